@@ -12,7 +12,7 @@ DEVICE ?= cpu
 GEO6D_SUBSET ?= tiny
 export GEO6D_SUBSET
 
-.PHONY: setup system-deps lock test test-fast demo data tiny weights tables book bench clean help
+.PHONY: setup system-deps lock test test-fast demo data tiny weights tables book bench sweep clean help
 
 help:
 	@echo "make setup   -- create $(VENV) from environment.lock (+ Debian packages when run as root)"
@@ -22,6 +22,7 @@ help:
 	@echo "make tables  -- the experiment grid behind paper Tables 1-6 (GEO6D_SUBSET=tiny|full)"
 	@echo "make book    -- build the HTML book offline (executes every notebook)"
 	@echo "make bench   -- per-stage timings next to their compute floor (DEVICE=cpu|cuda)"
+	@echo "make sweep   -- estimator over every image present, all protocols; results/sweep/sweep.{json,md}"
 
 setup: system-deps
 	$(PYTHON) -m venv $(VENV)
@@ -71,6 +72,9 @@ book:
 
 bench:
 	$(PY) -m geo6dpose bench --device $(DEVICE) --out bench
+
+sweep:
+	$(PY) -m geo6dpose sweep --device $(DEVICE) --out results/sweep
 
 clean:
 	rm -rf book/_build demo_out .pytest_cache

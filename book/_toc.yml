@@ -21,6 +21,9 @@ parts:
       - file: notebooks/10_table6_selection
       - file: notebooks/11_figures
       - file: notebooks/12_qualitative
+  - caption: Beyond the paper
+    chapters:
+      - file: notebooks/13_refinement
   - caption: Back matter
     chapters:
       - file: bibliography

@@ -45,7 +45,7 @@ def cmd_onboard(a) -> int:
 
     ds = BopDataset(datasets_root(a.dataset_root), a.dataset, a.split)
     cfg = replace(OnboardingConfig(), backbone=_backbone_config(a), alpha_deg=a.alpha, delta_deg=a.delta,
-                  pca_dim=None if a.pca_dim == 0 else a.pca_dim)
+                  pca_dim=None if a.pca_dim == 0 else a.pca_dim, feature_dtype=a.feature_dtype)
     dirs = onboard_dataset(ds, a.objects, cfg, a.out, device=a.device)
     print(f"template databases: {Path(next(iter(dirs.values()))).parent if dirs else a.out}")
     return 0
@@ -81,7 +81,8 @@ def cmd_evaluate(a) -> int:
 def cmd_demo(a) -> int:
     from geo6dpose.demo import run_demo
 
-    run_demo(out=Path(a.out), detections=a.detections, backbone=a.backbone, weights=a.weights, device=a.device)
+    run_demo(out=Path(a.out), detections=a.detections, backbone=a.backbone, weights=a.weights, device=a.device,
+             refine=a.refine)
     return 0
 
 
@@ -97,6 +98,12 @@ def cmd_bench(a) -> int:
 
     bench_command(out=Path(a.out), device=a.device, quick=a.quick)
     return 0
+
+
+def cmd_sweep(a) -> int:
+    from geo6dpose.experiments.sweep import sweep_command
+
+    return sweep_command(a)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--alpha", type=float, default=25.0, help="view spacing on the sphere (deg)")
     q.add_argument("--delta", type=float, default=60.0, help="in-plane rotation step (deg)")
     q.add_argument("--pca-dim", type=int, default=256, help="0 = no PCA")
+    q.add_argument("--feature-dtype", choices=["float32", "bfloat16"], default="float32",
+                   help="backbone precision of the template features (part of the cache key; default float32)")
     q.add_argument("--device", default="cpu")
     q.add_argument("--out", required=True)
     q.set_defaults(func=cmd_onboard)
@@ -138,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size-gate", action="store_true", help="reject masks implausible for the object's size")
     q.add_argument("--device", default="cpu")
     q.add_argument("--max-images", type=int, default=None)
+    q.add_argument("--refine", choices=["none", "icp"], default="none",
+                   help="refine the selected pose: icp = point-to-plane ICP with a trust region (default none)")
     q.set_defaults(func=cmd_estimate)
 
     q = sub.add_parser("evaluate", help="BOP'19 scores (VSD, MSSD, MSPD, AR) of a result CSV")
@@ -155,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--backbone", default=None, help="default: dinov2_vitb14 if its weights exist, else classical")
     q.add_argument("--weights", default=None)
     q.add_argument("--device", default="cpu")
+    q.add_argument("--refine", choices=["none", "icp"], default="none", help="ICP after pose selection (default none)")
     q.set_defaults(func=cmd_demo)
 
     q = sub.add_parser("tables", help="run the experiment grid behind paper Tables 1-6 and render them")
@@ -168,6 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--device", default="cpu")
     q.add_argument("--quick", action="store_true")
     q.set_defaults(func=cmd_bench)
+
+    q = sub.add_parser("sweep", help="estimator over every image present, all protocols; exit 1 on any error")
+    q.add_argument("--datasets-root", default=None, help="BOP datasets to include (default $GEO6D_DATASETS or data/bop)")
+    q.add_argument("--out", default="results/sweep")
+    q.add_argument("--backbone", default="classical",
+                   help="classical (weight-free, default), auto (DINOv2-B when its weights exist) or a backbone name")
+    q.add_argument("--protocols", default="gt,cnos-tgt,cnos-conf")
+    q.add_argument("--max-images", type=int, default=None, help="per dataset (default: all)")
+    q.add_argument("--alpha", type=float, default=25.0, help="template view spacing (deg), as onboard")
+    q.add_argument("--delta", type=float, default=60.0, help="template in-plane step (deg), as onboard")
+    q.add_argument("--device", default="cpu")
+    q.set_defaults(func=cmd_sweep)
     return p
 
 

@@ -50,6 +50,10 @@ class OnboardingConfig:
     supersample: int = 2  # anti-aliasing factor of the template renders
     ambient: float = 0.3
     light_intensity: float | None = None  # directional light at the camera; None = renderer default
+    # backbone precision of the template features: float32 | bfloat16 (the compact ViT's bf16
+    # path, several times faster on AMX CPUs; bench/results.md measures it and what it changes).
+    # Hashed into the template cache key only when not float32, so float32 caches keep their keys.
+    feature_dtype: str = "float32"
 
 
 @dataclass(frozen=True)
@@ -68,7 +72,20 @@ class InferenceConfig:
     wae_model_points: int = 1000
     seed: int = 0
     device: str = "cpu"
-    dtype: str = "float32"  # backbone autocast and matching dtype: float32 | bfloat16
+    dtype: str = "float32"  # backbone precision: float32 | bfloat16 (scene crops; see bench/results.md)
+    # MNN matmul precision: float32 | bfloat16. bf16 rounds similarities to 8 mantissa bits, which
+    # ties and reorders near-equal matches and moves poses (bench/results.md); float32 keeps them.
+    matching_dtype: str = "float32"
+    # Optional refinement after selection (not in the paper; see geo6dpose.inference.refine).
+    # Lengths are fractions of the object diameter d.
+    refine: str = "none"  # "none" | "icp"
+    refine_iterations: int = 30  # ICP iteration cap
+    refine_kernel_fraction: float = 0.05  # Tukey k (point-to-plane residual)
+    refine_max_corr_fraction: float = 0.1  # correspondence search radius
+    refine_max_move_fraction: float = 0.25  # trust region: largest model-point displacement
+    refine_wae_tolerance: float = 0.1  # reject when the refined WAE exceeds the coarse by this fraction
+    refine_min_points: int = 50  # fewest scene points to attempt ICP
+    refine_surface_points: int = 2000  # model surface samples (with normals) ICP registers onto
 
 
 @dataclass(frozen=True)

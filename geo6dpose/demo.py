@@ -53,7 +53,7 @@ def _first_image(path: Path) -> tuple[int, int]:
 
 
 def run_demo(out: Path, detections: str | None = None, backbone: str | None = None, weights: str | None = None,
-             device: str = "cpu", log=print) -> dict:
+             device: str = "cpu", log=print, refine: str = "none") -> dict:
     from geo6dpose.bop import protocols
     from geo6dpose.bop.dataset import BopDataset
     from geo6dpose.bop.results import result_filename
@@ -79,7 +79,7 @@ def run_demo(out: Path, detections: str | None = None, backbone: str | None = No
     obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps})
     cfg = replace(OnboardingConfig(), backbone=bcfg)
     tdirs = onboard_dataset(ds, obj_ids, cfg, templates_cache(), device=device)
-    est = load_estimator(ds, next(iter(tdirs.values())).parent, InferenceConfig(device=device), obj_ids)
+    est = load_estimator(ds, next(iter(tdirs.values())).parent, InferenceConfig(device=device, refine=refine), obj_ids)
     csv = out / result_filename("geo6ddemo", name, "test")
     info = estimate_dataset(ds, est, priors, csv, extra_info={"protocol": protocol, "image_source": source})
     scores = {}

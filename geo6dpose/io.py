@@ -59,6 +59,36 @@ def read_json(path: str | Path) -> Any:
         raise DataError(path, f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"  # the IEND chunk type and its CRC, which close every PNG
+
+
+def read_image(path: str | Path, flags: int | None = None):
+    """An image file decoded by OpenCV (``flags`` default ``cv2.IMREAD_UNCHANGED``).
+
+    A missing, truncated or undecodable file raises :class:`DataError` naming it. A PNG is
+    checked for its final IEND chunk first: an interrupted copy or download otherwise fails
+    inside libpng, which prints its own message to stderr next to ours.
+    """
+    import cv2
+    import numpy as np
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except OSError as e:
+        raise DataError(path, f"cannot read file: {e.strerror or e}") from None
+    if data.startswith(_PNG_SIGNATURE) and data.rfind(_PNG_END) < 0:  # rfind: tools may append bytes after it
+        raise DataError(path, f"truncated PNG ({len(data)} bytes, no IEND chunk at the end)")
+    im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags) \
+        if data else None
+    if im is None:
+        raise DataError(path, "not a readable image (truncated, corrupt or not an image file)")
+    return im
+
+
 def require(mapping: dict, key: str, path: str | Path, where: str = "") -> Any:
     """``mapping[key]`` or a :class:`DataError` naming the file, the entry and the field."""
     try:

@@ -237,6 +237,23 @@ class Renderer:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def release_context(self) -> None:
+        """Detach the OpenGL context from the calling thread.
+
+        A context is current in at most one thread; :meth:`render` makes it current in the
+        calling thread, so after this another thread may render with this renderer (one thread
+        at a time; e.g. a render-ahead thread during onboarding).
+        """
+        if self._gl is None:
+            return
+        platform = self._gl._platform
+        if os.environ.get("PYOPENGL_PLATFORM") == "egl":  # pyrender's EGL make_uncurrent is a no-op
+            from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
+
+            eglMakeCurrent(platform._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+        else:
+            platform.make_uncurrent()
+
     def close(self) -> None:
         """Release the OpenGL context (the renderer cannot be used afterwards)."""
         if self._gl is not None:

@@ -327,3 +327,17 @@ def test_features_command_bad_image(tmp_path):
     with pytest.raises(DataError, match="not a readable image"):
         features_command("classical", None, 9, junk, tmp_path / "f.npy")
     assert not (tmp_path / "f.npy").exists()
+
+
+def test_bf16_micro_batches_do_not_change_features(vits, monkeypatch):
+    """The bf16 path runs in micro-batches of BF16_MICRO_BATCH crops: the split must not matter."""
+    import geo6dpose.features.backbones as backbones
+
+    imgs = torch.from_numpy(np.stack([_textured(i) for i in range(3)])).permute(0, 3, 1, 2).float() / 255
+    out = {}
+    for mb in (1, 2):  # 3 crops: one pass of 1+1+1 against 2+1
+        monkeypatch.setattr(backbones, "BF16_MICRO_BATCH", mb)
+        out[mb] = vits.extract(imgs, dtype=torch.bfloat16)
+    cos = torch.nn.functional.cosine_similarity(out[1], out[2], dim=-1)
+    assert cos.min() > 0.9999, cos.min()
+    assert out[2].shape == (3, 30, 30, 384)

@@ -46,14 +46,20 @@ def test_quick_bench_writes_report(tmp_path, shared_data):
         assert ref["floor_seconds"] > 0 and math.isclose(ref["ratio"], ref["seconds"] / ref["floor_seconds"])
         assert ref["flops"] == 2.0 * ref["n_s"] * ref["sum_n_i"] * ref["d"]
     assert data["machine"]["copy_bandwidth_gbs"] > 0
+    f16 = data["matching"]["reference_float16_storage"]  # what inference keeps: half the float32 bytes
+    assert f16["packed_float32_mib"] == 2 * f16["mib"] > 0 and f16["seconds"] > 0
     assert {"ransac", "wae"} <= set(data["ransac_wae"])
-    for key in ("classical/float32", "classical/bfloat16"):
+    for key in ("classical/float32", "classical/bf16 matching"):
         stages = data["image"][key]
         for s in STAGE_NAMES + ("total",):
             assert {"seconds", "floor_seconds", "ratio"} <= set(stages[s])
         assert stages["matching"]["floor_seconds"] > 0
-    diffs = data["image"]["classical/bf16_vs_fp32"]
-    assert diffs and {"rotation_deg", "translation_mm", "mssd_mm"} <= set(diffs[0])
+    study = data["image"]["classical/precision"]
+    assert set(study) == {"fp32", "bf16 matching"}
+    fp32 = study["fp32"]  # fp32 against itself: no change, and a real AR in [0, 1]
+    assert fp32["same_template"] == fp32["n"] and fp32["max_rotation_deg"] < 1e-3 and 0 <= fp32["ar"] <= 1
+    diffs = study["bf16 matching"]["instances"]
+    assert diffs and {"rotation_deg", "translation_mm", "mssd_mm", "same_template"} <= set(diffs[0])
     onb = data["onboarding"]["classical"]
     assert {"render", "features", "pca", "templates"} <= set(onb) and onb["templates"] == 10
     assert data["memory"]["peak_rss_mib"] > 0 and data["targets"]

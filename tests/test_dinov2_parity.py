@@ -198,8 +198,9 @@ def test_registers_compact_vit_matches_transformers(image, tmp_path):
         assert diff < TOL, f"{weights}: {diff:.2e}"
 
 
-def test_swiglu_block_matches_official():
-    # ViT-G's fused SwiGLU FFN, on a tiny official model (ViT-G itself is too big to run here)
+def _tiny_swiglu_pair():
+    """ViT-G's fused SwiGLU FFN on a tiny official model (ViT-G itself is too big to run here):
+    (official, ours with the same weights, input, official patch tokens)."""
     torch.manual_seed(6)
     official = _perturb(vits.DinoVisionTransformer(img_size=518, patch_size=14, embed_dim=64, depth=2, num_heads=2,
                                                    init_values=1.0, block_chunks=0, ffn_layer="swiglufused"), 6)
@@ -208,6 +209,12 @@ def test_swiglu_block_matches_official():
     x = torch.randn(1, 3, 280, 280)
     with torch.inference_mode():
         ref = official.forward_features(x)["x_norm_patchtokens"]
+    return official, ours, x, ref
+
+
+def test_swiglu_block_matches_official():
+    _, ours, x, ref = _tiny_swiglu_pair()
+    with torch.inference_mode():
         assert (ours.patch_features(x, 2, True) - ref).abs().max() < TOL
 
 
@@ -228,3 +235,53 @@ def test_registry_architectures_match_official_parameter_shapes(name, builder, m
     # heads do not show in parameter shapes
     assert (official.num_heads, official.n_blocks, official.embed_dim) == (spec.heads, spec.depth, spec.embed_dim)
     assert ours.blocks[0].attn.heads == official.blocks[0].attn.num_heads
+
+
+# --- the bf16 path (geo6dpose.features.vit.Bf16ViT) against the official fp32 features --------
+
+# measured min per-patch cosine: 0.99997 here (bf16 autocast: 0.99997; random ViT-B: 0.99998); the
+# margin allows for the larger activations of trained weights, which were not available to measure
+BF16_MIN_COS = 0.999
+
+
+def _cos(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.cosine_similarity(a.reshape(-1, a.shape[-1]), b.reshape(-1, b.shape[-1]), dim=-1)
+
+
+def _check_bf16(bb, image, ref) -> None:
+    fp32 = bb.extract(image)
+    assert bb._forward_bf16 is not None  # the compact ViT takes the bf16 path, not autocast
+    bf16 = bb.extract(image, dtype=torch.bfloat16)
+    assert bf16.dtype == torch.float32 and bf16.shape == fp32.shape
+    cos = _cos(bf16, ref)
+    assert cos.min() > BF16_MIN_COS, f"{bb}: min cos {cos.min():.5f}"
+    assert (bf16 - fp32).abs().max() > 0  # it really ran in bf16
+    assert torch.equal(bb.extract(image), fp32)  # the fp32 path is untouched by the bf16 weight copy
+
+
+def test_bf16_path_stays_close_to_official_fp32(image, tmp_path):
+    model = _official(vits.vit_small, seed=2)
+    ckpt = tmp_path / "dinov2_vits14_pretrain.pth"
+    torch.save(model.state_dict(), ckpt)
+    refs = _official_references(model, image)
+    for layer, final_norm in [(9, False), (12, True)]:
+        _check_bf16(load_backbone(BackboneConfig(name="dinov2_vits14", weights=str(ckpt), layer=layer,
+                                                 final_norm=final_norm)), image, refs[(layer, final_norm)])
+
+
+def test_bf16_path_with_registers(image, tmp_path):
+    # the official PyPI code predates registers; the fp32 path is checked against transformers above
+    net = DinoViT(BACKBONES["dinov2_vits14_reg"].vit_arch())
+    net.init_random(5)
+    ckpt = tmp_path / "dinov2_vits14_reg_pretrain.pth"
+    torch.save(_perturb(net, 5).state_dict(), ckpt)
+    bb = load_backbone(BackboneConfig(name="dinov2_vits14_reg", weights=str(ckpt), layer=12, final_norm=True))
+    _check_bf16(bb, image, bb.extract(image))
+
+
+def test_bf16_swiglu_block_stays_close_to_official():
+    from geo6dpose.features.vit import Bf16ViT
+
+    _, ours, x, ref = _tiny_swiglu_pair()
+    with torch.inference_mode():
+        assert _cos(Bf16ViT(ours, 2).patch_features(x, True), ref).min() > BF16_MIN_COS

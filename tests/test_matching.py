@@ -9,7 +9,9 @@ from geo6dpose.errors import ConfigError
 from geo6dpose.inference.matching import (
     correspondences,
     l2_normalize,
+    match_layout,
     mutual_nearest_neighbours,
+    pack_flat,
     template_scores,
     top_k_templates,
 )
@@ -137,3 +139,96 @@ def test_bad_shapes_and_backend_are_reported():
     with pytest.raises(ConfigError, match="backend"):
         mutual_nearest_neighbours(torch.zeros(3, 4), torch.zeros(2, 5, 4),
                                   torch.ones(2, 5, dtype=torch.bool), backend="cuda")
+
+
+# --- the estimator's single packed copy: pack_flat + match_layout ---------------------------
+
+def _flat(tmpl, valid):
+    """Flat (P x D) rows + offsets of a prefix-valid padded bank (TemplateDatabase layout)."""
+    counts = valid.sum(1)
+    rows = np.concatenate([tmpl[v, :c] for v, c in enumerate(counts)]) if counts.sum() else np.zeros((0, tmpl.shape[2]))
+    return rows, np.concatenate([[0], np.cumsum(counts)])
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+@pytest.mark.parametrize("store,dtype", [(torch.float32, torch.float32), (torch.float16, torch.float32),
+                                         (torch.bfloat16, torch.bfloat16)])
+def test_flat_layout_equals_padded_matching(backend, store, dtype):
+    rng = np.random.default_rng(5)
+    scene, tmpl, valid = integer_problem(rng, 37, 9, 13, prefix=True)
+    tmpl[~valid] = 0.0
+    rows, offsets = _flat(tmpl, valid)
+    # small integers are exact in every storage dtype: the result must equal the brute force
+    lay = pack_flat(torch.tensor(rows, dtype=torch.float32).to(store), offsets, store)
+    assert lay.desc.dtype == store and lay.rows is None
+    res = match_layout(torch.tensor(scene, dtype=torch.float32), lay, dtype=dtype, chunk=2, backend=backend)
+    check(res, brute_force(scene, tmpl, valid))
+    # numpy (memory-mapped database) input packs the same
+    lay_np = pack_flat(rows.astype(np.float32), offsets, store)
+    assert torch.equal(lay_np.desc, lay.desc) and np.array_equal(lay_np.order, lay.order)
+
+
+def test_float16_storage_upcast_gives_the_float32_similarities():
+    """The estimator keeps the database's float16 and upcasts per chunk: bit-identical to
+    matching a float32 copy of the same float16 values (random unit vectors, many chunks)."""
+    g = torch.Generator().manual_seed(0)
+    counts = torch.randint(1, 40, (30,), generator=g)
+    offsets = np.concatenate([[0], np.cumsum(counts.numpy())])
+    rows16 = l2_normalize(torch.randn(int(counts.sum()), 32, generator=g)).half()
+    scene = l2_normalize(torch.randn(50, 32, generator=g))
+    a = match_layout(scene, pack_flat(rows16, offsets, torch.float16), dtype=torch.float32, chunk=3)
+    b = match_layout(scene, pack_flat(rows16.float(), offsets, torch.float32), dtype=torch.float32, chunk=3)
+    for f in ("count", "scene_to_template", "mutual", "similarity"):
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    assert a.count.sum() > 0
+
+
+def _random_database(seed: int = 0, V: int = 12, D: int = 16):
+    from geo6dpose.features.pca import PCAProjection
+    from geo6dpose.onboarding.database import TemplateDatabase
+
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(0, 30, V)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    P = int(offsets[-1])
+    desc = l2_normalize(torch.tensor(rng.normal(size=(P, D)), dtype=torch.float32)).numpy().astype(np.float16)
+    T = np.tile(np.eye(4), (V, 1, 1))
+    T[:, 2, 3] = 500.0
+    pca = PCAProjection(np.zeros(D, np.float32), None, np.ones(D, np.float32), float(D))
+    return TemplateDatabase(1, desc, rng.normal(size=(P, 3)).astype(np.float32), np.zeros(P, np.int16), offsets, T,
+                            np.eye(3), pca, {"config": {"object_px": 336.0}})
+
+
+@pytest.mark.parametrize("matching_dtype,store", [("float32", torch.float16), ("bfloat16", torch.bfloat16)])
+def test_estimator_keeps_one_packed_copy_that_matches_like_the_padded_one(matching_dtype, store):
+    from geo6dpose.config import InferenceConfig
+    from geo6dpose.inference.estimator import Geo6DPoseEstimator, ObjectModel
+
+    from oracle import OracleBackbone
+
+    db = _random_database()
+    obj = {1: ObjectModel(100.0, np.zeros((10, 3)), np.zeros(3))}
+    est = Geo6DPoseEstimator({1: db}, obj, OracleBackbone(dim=16), InferenceConfig(matching_dtype=matching_dtype))
+    layout, geo = est.templates(1)
+    assert est.templates(1)[0] is layout  # made once
+    assert layout.desc.dtype == store and layout.desc.shape == db.descriptors.shape and geo.descriptors is None
+    dt = est.matching_dtype
+    scene = l2_normalize(torch.randn(40, 16, generator=torch.Generator().manual_seed(1)))
+    pad = db.padded(dtype=dt)  # the former inference path: a padded copy in the matching dtype
+    ref = mutual_nearest_neighbours(scene, pad.descriptors, pad.valid, dtype=dt, normalize=False)
+    got = match_layout(scene, layout, dtype=dt)
+    for f in ("count", "scene_to_template", "mutual", "similarity"):
+        assert torch.equal(getattr(got, f), getattr(ref, f)), f
+    assert torch.equal(geo.points_model, pad.points_model) and torch.equal(geo.valid, pad.valid)
+
+
+def test_inference_dtypes_are_validated():
+    from geo6dpose.config import InferenceConfig
+    from geo6dpose.inference.estimator import Geo6DPoseEstimator, ObjectModel
+
+    from oracle import OracleBackbone
+
+    obj = {1: ObjectModel(100.0, np.zeros((10, 3)), np.zeros(3))}
+    for kw in ({"matching_dtype": "float16"}, {"dtype": "fp32"}):
+        with pytest.raises(ConfigError, match=next(iter(kw))):
+            Geo6DPoseEstimator({1: _random_database()}, obj, OracleBackbone(dim=16), InferenceConfig(**kw))

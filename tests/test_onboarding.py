@@ -121,3 +121,85 @@ def test_onboard_dataset_caches_and_rejects_unknown_objects(tmp_path, bop_root):
     assert first == again and sum("onboarding" in l for l in logs) == 1
     with pytest.raises(ConfigError, match="unknown object"):
         onboard_dataset(ds, [99], cfg, tmp_path, backbone=OracleBackbone(), progress=False)
+
+
+# --- feature dtype in the config, render-ahead thread, float16 PCA --------------------------
+
+def test_feature_dtype_is_a_config_field_and_keeps_float32_keys():
+    from dataclasses import replace
+
+    from geo6dpose.config import config_hash, to_dict
+    from geo6dpose.onboarding.onboard import hashed_config, onboarding_key
+
+    cfg = oracle_onboarding()
+    # the float32 key is the one computed before the field existed (the dict without it)
+    legacy = {k: v for k, v in to_dict(cfg).items() if k != "feature_dtype"}
+    assert onboarding_key(cfg, CAM, "lmo") == config_hash({"onboarding": legacy, "f": round(CAM.f_mean, 6),
+                                                           "dataset": "lmo"})
+    bf = replace(cfg, feature_dtype="bfloat16")
+    assert onboarding_key(bf, CAM, "lmo") != onboarding_key(cfg, CAM, "lmo")
+    # the former keyword and the field name the same cache
+    assert onboarding_key(cfg, CAM, "lmo", feature_dtype="bfloat16") == onboarding_key(bf, CAM, "lmo")
+    assert hashed_config(bf)["feature_dtype"] == "bfloat16" and "feature_dtype" not in hashed_config(cfg)
+
+
+def test_cli_onboard_has_feature_dtype_flag():
+    from geo6dpose.cli import build_parser
+
+    a = build_parser().parse_args(["onboard", "--dataset", "lmo", "--out", "x", "--feature-dtype", "bfloat16"])
+    assert a.feature_dtype == "bfloat16"
+    assert build_parser().parse_args(["onboard", "--dataset", "lmo", "--out", "x"]).feature_dtype == "float32"
+
+
+def test_render_ahead_gives_the_same_database_and_frees_the_renderer(box):
+    # prefetch=None would pick False here (CPU backbone): both ways forced
+    from geo6dpose.config import config_hash, to_dict
+
+    cfg = oracle_onboarding(alpha=90.0, delta=120.0)
+    with Renderer(420, 420) as r:
+        a = onboard_object(box, 1, box.diameter, CAM, cfg, OracleBackbone(), r, batch_size=3, prefetch=True,
+                           progress=False)
+        b = onboard_object(box, 1, box.diameter, CAM, cfg, OracleBackbone(), r, batch_size=3, prefetch=False,
+                           progress=False)
+        # the calling thread renders again after the render thread is done
+        assert r.render([box], a.T_cam_from_obj[:1], a.K_R).mask(0).any()
+    for name in ("descriptors", "points_cam", "patch_index", "offsets"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    legacy = {k: v for k, v in to_dict(cfg).items() if k != "feature_dtype"}  # float32: the former hash
+    assert a.meta["config_hash"] == b.meta["config_hash"] == config_hash(legacy)
+
+
+def test_render_thread_errors_reach_the_caller(box):
+    with Renderer(420, 420) as r:
+        real = r.render
+
+        def fail_third(*args, _n=[0], **kw):
+            _n[0] += 1
+            if _n[0] == 3:
+                raise RuntimeError("render failed in the thread")
+            return real(*args, **kw)
+
+        r.render = fail_third
+        with pytest.raises(RuntimeError, match="in the thread"):
+            onboard_object(box, 1, box.diameter, CAM, oracle_onboarding(alpha=90.0, delta=120.0), OracleBackbone(), r,
+                           batch_size=2, prefetch=True, progress=False)
+        r.render = real  # the thread released the context: this thread renders again
+        assert r.render([box], _front(box)[None], template_camera(CAM, 420).K).depth.max() > 0
+
+
+def _front(box):
+    T = np.eye(4)
+    T[2, 3] = 3 * box.diameter
+    return T
+
+
+def test_pca_on_float16_descriptors_matches_float32(rng):
+    x16 = (rng.normal(size=(20000, 24)) @ rng.normal(size=(24, 24))).astype(np.float16)
+    a, b = fit_pca(x16, 8), fit_pca(x16.astype(np.float32), 8)
+    np.testing.assert_allclose(a.mean, b.mean, atol=1e-6)
+    np.testing.assert_allclose(np.abs(a.components.T @ b.components), np.eye(8), atol=1e-5)
+    ya = a.project(torch.from_numpy(x16))  # float16 in: float32 chunks
+    yb = a.project(torch.from_numpy(x16.astype(np.float32)))
+    assert ya.dtype == torch.float32 and torch.allclose(ya, yb, atol=1e-6)
+    mean_t, comp_t = a.tensors("cpu")
+    assert a.tensors("cpu")[1] is comp_t  # made once per device

@@ -275,3 +275,30 @@ def test_numpy2_shim_makes_pyrender_bounds_work():
     scene.add(mesh, pose=pose(t=(10, 0, 0)))
     np.testing.assert_allclose(scene.bounds, [pts.min(0) + [10, 0, 0], pts.max(0) + [10, 0, 0]])
     assert not hasattr(np, "infty")  # the shim patches pyrender, not numpy
+
+
+def test_renderer_moves_between_threads_after_release():
+    """``release_context`` lets another thread render (the onboarding render-ahead thread), and
+    the first thread renders again afterwards; each thread gets the same image."""
+    import threading
+
+    ball = sphere(60.0)
+    with Renderer(W, H, convention="opencv") as r:
+        here = r.render([ball], pose(), K, supersample=2)
+        r.release_context()
+        out, errors = {}, []
+
+        def other():
+            try:
+                out["rgb"] = r.render([ball], pose(), K, supersample=2).rgb
+            except Exception as e:  # reported below: pytest does not see thread exceptions
+                errors.append(e)
+            finally:
+                r.release_context()
+
+        t = threading.Thread(target=other)
+        t.start()
+        t.join()
+        assert not errors, errors
+        assert np.array_equal(out["rgb"], here.rgb) and here.mask(0).sum() > 1000
+        assert np.array_equal(r.render([ball], pose(), K, supersample=2).rgb, here.rgb)

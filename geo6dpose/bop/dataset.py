@@ -23,7 +23,7 @@ import numpy as np
 
 from geo6dpose.camera import CameraIntrinsics
 from geo6dpose.errors import ConfigError, DataError
-from geo6dpose.io import read_json, require
+from geo6dpose.io import read_image, read_json, require
 from geo6dpose.mesh import Mesh, load_ply
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -128,6 +128,13 @@ def _int_keys(d: dict, path: Path) -> dict[int, object]:
         raise DataError(path, f"non-integer key: {e}") from None
 
 
+def _list_of_objects(value, path: Path, where: str) -> list[dict]:
+    """A JSON list of objects (one per instance), or a DataError naming the entry."""
+    if not isinstance(value, list) or not all(isinstance(e, dict) for e in value):
+        raise DataError(path, f"{where}: expected a list of objects (one per instance), got {value!r:.60}")
+    return value
+
+
 def _floats(value, n: int, path: Path, where: str) -> np.ndarray:
     """``value`` as a float64 array of ``n`` finite numbers, or a DataError naming the field."""
     try:
@@ -139,14 +146,26 @@ def _floats(value, n: int, path: Path, where: str) -> np.ndarray:
     return a
 
 
+def _list_field(entry: dict, key: str, path: Path, where: str) -> list:
+    """``entry[key]`` (default ``[]``) that must be a JSON list."""
+    value = entry.get(key, [])
+    if not isinstance(value, list):
+        raise DataError(path, f"{where}: '{key}' must be a list, got {value!r:.60}")
+    return value
+
+
 def _parse_model_info(obj_id: int, entry: dict, path: Path) -> ModelInfo:
     where = f"object {obj_id}"
+    if not isinstance(entry, dict):
+        raise DataError(path, f"{where}: expected a JSON object with 'diameter', 'min_x', ..., got {entry!r:.60}")
     diameter = float(_floats(require(entry, "diameter", path, where), 1, path, f"{where} diameter")[0])
+    if diameter <= 0:  # every BOP threshold is a fraction of it: 0 would accept nothing, silently
+        raise DataError(path, f"{where}: 'diameter' must be positive, got {diameter}")
     bbox_min = np.array([float(_floats(require(entry, f"min_{a}", path, where), 1, path,
                                        f"{where} min_{a}")[0]) for a in "xyz"])
     bbox_size = np.array([float(_floats(require(entry, f"size_{a}", path, where), 1, path,
                                         f"{where} size_{a}")[0]) for a in "xyz"])
-    disc = entry.get("symmetries_discrete", [])
+    disc = _list_field(entry, "symmetries_discrete", path, where)
     sym_d = np.stack([_floats(s, 16, path, f"{where} symmetries_discrete[{i}]").reshape(4, 4)
                       for i, s in enumerate(disc)]) if disc else np.zeros((0, 4, 4))
     sym_c = tuple(
@@ -154,17 +173,13 @@ def _parse_model_info(obj_id: int, entry: dict, path: Path) -> ModelInfo:
                  f"{where} symmetries_continuous[{i}].axis"),
          _floats(require(s, "offset", path, f"{where} symmetries_continuous[{i}]"), 3, path,
                  f"{where} symmetries_continuous[{i}].offset"))
-        for i, s in enumerate(entry.get("symmetries_continuous", [])))
+        for i, s in enumerate(_list_field(entry, "symmetries_continuous", path, where)))
     return ModelInfo(obj_id, diameter, sym_d, sym_c, bbox_min, bbox_size)
 
 
 def _read_image(path: Path) -> np.ndarray:
-    import cv2
-
-    im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if im is None:
-        raise DataError(path, "cannot decode image")
-    return im
+    """Decoded as stored (cv2 ``IMREAD_UNCHANGED``); truncated or broken files raise DataError."""
+    return read_image(path)
 
 
 class BopDataset:
@@ -399,10 +414,10 @@ class BopDataset:
         info = self._scene_json(scene_id, "scene_gt_info.json", required=False)
         if info is None:
             return None
+        path = self._scene_path(scene_id) / "scene_gt_info.json"
         if int(im_id) not in info:
-            raise DataError(self._scene_path(scene_id) / "scene_gt_info.json",
-                            f"image {im_id} not found")
-        return info[int(im_id)]
+            raise DataError(path, f"image {im_id} not found")
+        return _list_of_objects(info[int(im_id)], path, f"image {im_id}")
 
     def gt(self, scene_id: int, im_id: int) -> list[GTInstance]:
         """Ground-truth instances of an image; DataError when the split has no GT."""
@@ -413,13 +428,13 @@ class BopDataset:
         entries = self._scene_json(scene_id, "scene_gt.json")
         if int(im_id) not in entries:
             raise DataError(path, f"image {im_id} not found")
+        instances = _list_of_objects(entries[int(im_id)], path, f"image {im_id}")
         infos = self.gt_info(scene_id, im_id)
-        if infos is not None and len(infos) != len(entries[int(im_id)]):
-            raise DataError(self._scene_path(scene_id) / "scene_gt_info.json",
-                            f"image {im_id}: {len(infos)} entries but scene_gt has "
-                            f"{len(entries[int(im_id)])}")
+        info_path = self._scene_path(scene_id) / "scene_gt_info.json"
+        if infos is not None and len(infos) != len(instances):
+            raise DataError(info_path, f"image {im_id}: {len(infos)} entries but scene_gt has {len(instances)}")
         out = []
-        for i, e in enumerate(entries[int(im_id)]):
+        for i, e in enumerate(instances):
             where = f"image {im_id} instance {i}"
             R = _floats(require(e, "cam_R_m2c", path, where), 9, path, f"{where} cam_R_m2c")
             t = _floats(require(e, "cam_t_m2c", path, where), 3, path, f"{where} cam_t_m2c")
@@ -429,11 +444,11 @@ class BopDataset:
             visib = bbox = None
             if infos is not None:
                 visib = infos[i].get("visib_fract")
-                visib = None if visib is None else float(visib)
+                visib = None if visib is None else float(_floats(visib, 1, info_path, f"{where} visib_fract")[0])
                 b = infos[i].get("bbox_visib")
-                bbox = None if b is None else tuple(int(x) for x in b)
+                bbox = None if b is None else tuple(int(x) for x in _floats(b, 4, info_path, f"{where} bbox_visib"))
             obj_id = require(e, "obj_id", path, where)
-            if not isinstance(obj_id, int):
+            if not isinstance(obj_id, int) or isinstance(obj_id, bool):
                 raise DataError(path, f"{where}: obj_id must be an integer, got {obj_id!r:.40}")
             out.append(GTInstance(obj_id, T, i, visib, bbox))
         return out

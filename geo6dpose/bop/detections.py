@@ -12,7 +12,7 @@ import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Collection, Iterable
 
 import numpy as np
 
@@ -129,24 +129,33 @@ def _float_field(entry: dict, key: str, path: Path, where: str) -> float:
 
 
 def load_cnos_detections(path: str | Path,
-                         images: Iterable[tuple[int, int]] | None = None) -> list[Detection]:
+                         images: Iterable[tuple[int, int]] | None = None,
+                         obj_ids: Collection[int] | None = None) -> list[Detection]:
     """Detections of a CNOS JSON file, in file order.
 
     Args:
         path: ``.json`` or ``.json.gz`` file.
         images: optional (scene_id, im_id) pairs to keep; masks of other images are not decoded
             (a full dataset's masks take GBs).
+        obj_ids: the dataset's objects, if given: a detection of any other ``category_id`` (in
+            any image) is a DataError -- the file belongs to another dataset, and dropping its
+            detections would silently give an empty result.
     """
     path = Path(path)
     raw = _read_json_any(path)
     if not isinstance(raw, list):
         raise DataError(path, "expected a JSON list of detections")
     keep = None if images is None else {(int(s), int(i)) for s, i in images}
+    known = None if obj_ids is None else {int(o) for o in obj_ids}
     out = []
     for k, e in enumerate(raw):
         where = f"detection {k}"
         scene_id = _int_field(e, "scene_id", path, where)
         im_id = _int_field(e, "image_id", path, where)
+        obj_id = _int_field(e, "category_id", path, where)
+        if known is not None and obj_id not in known:
+            raise DataError(path, f"{where}: 'category_id' {obj_id} is not an object of the dataset "
+                                  f"(objects: {sorted(known)}); detections of another dataset?")
         if keep is not None and (scene_id, im_id) not in keep:
             continue
         bbox = require(e, "bbox", path, where)
@@ -158,8 +167,7 @@ def load_cnos_detections(path: str | Path,
             raise DataError(path, f"{where}: 'bbox' is not finite")
         mask = rle_to_mask(require(e, "segmentation", path, where), path, f"{where} segmentation")
         time = _float_field(e, "time", path, where) if "time" in e else -1.0
-        out.append(Detection(scene_id, im_id, _int_field(e, "category_id", path, where),
-                             _float_field(e, "score", path, where), box, mask, time))
+        out.append(Detection(scene_id, im_id, obj_id, _float_field(e, "score", path, where), box, mask, time))
     return out
 
 

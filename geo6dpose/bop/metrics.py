@@ -38,6 +38,13 @@ MSPD_REFERENCE_WIDTH = 640.0
 MAX_SYM_DISC_STEP = 0.01  # fraction of the diameter travelled between discretised rotations
 VSD_DELTA_DEFAULT = 15.0  # mm; ITODD uses 5 (DatasetSpec.vsd_delta)
 
+# Poses whose model corners lie beyond this (mm) are not rendered (render_distance): 1e15 mm is
+# ten orders of magnitude past the VSD far plane and keeps OpenGL's float32 products finite.
+RENDER_MAX_COORD_MM = 1e15
+# |R^T R - I| tolerance under which R is drawn as a rotation by pyrender; 1e-5 keeps result files
+# written with 6 decimals on the fast path.
+RIGID_ATOL = 1e-5
+
 _CHUNK_ELEMENTS = 1 << 21  # points x hypotheses per torch call (bounds memory to ~150 MB)
 
 
@@ -164,6 +171,7 @@ def mssd(R_est, t_est, R_gt, t_gt, pts, syms, diameter: float | None = None, dev
         err[sl] = (d ** 2).sum(-1).amax(0).amin(-1).sqrt()
     if diameter is not None:
         err[torch.linalg.norm(te - tg, dim=-1) >= diameter] = math.inf
+    err[torch.isnan(err)] = math.inf  # non-finite estimates: never a match, as NaN is in bop_toolkit
     return _out(err.reshape(batch), R_est)
 
 
@@ -198,6 +206,7 @@ def mspd(R_est, t_est, R_gt, t_gt, K, pts, syms, device=None):
         uv = h[..., :2] / h[..., 2:]
         d = uv[:, :, 1:] - uv[:, :, :1]
         err[sl] = (d[..., 0] ** 2 + d[..., 1] ** 2).amax(0).amin(-1).sqrt()
+    err[torch.isnan(err)] = math.inf  # non-finite estimates, points on the camera plane: never a match
     return _out(err.reshape(batch), R_est)
 
 
@@ -215,7 +224,7 @@ def sphere_projections_overlap(t_est, t_gt, radius: float) -> np.ndarray:
     te, tg = np.asarray(t_est, np.float64), np.asarray(t_gt, np.float64)
     ze, zg = te[..., 2], tg[..., 2]
     ok = (ze != 0) & (zg != 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # huge t: d = inf, no overlap
         d = np.linalg.norm(te[..., :2] / ze[..., None] - tg[..., :2] / zg[..., None], axis=-1)
         return ok & (d < radius * (1.0 / ze + 1.0 / zg))
 
@@ -278,9 +287,33 @@ def vsd_from_distances(dist_test: np.ndarray, dist_est: np.ndarray, dist_gt: np.
 
 def render_distance(renderer: "Renderer", mesh: "Mesh", T_cam_from_obj: np.ndarray, K: np.ndarray,
                     width: int, height: int) -> np.ndarray:
-    """Distance image ``(HxW)`` float64 of ``mesh`` alone at ``T_cam_from_obj (4x4)``."""
-    r = renderer.render([mesh], np.asarray(T_cam_from_obj, np.float64)[None], K,
-                        width=width, height=height, depth_only=True)
+    """Distance image ``(HxW)`` float64 of ``mesh`` alone at ``T_cam_from_obj (4x4)``.
+
+    Estimates are scored as given (bop_toolkit does not re-orthonormalise them either):
+
+    * a pose that cannot be drawn -- a non-finite entry, or a model bounding-box corner farther
+      than :data:`RENDER_MAX_COORD_MM` -- renders nothing (all zeros), as a rasteriser shows
+      nothing for NaN vertices; VSD then scores it 1 instead of the whole evaluation failing;
+    * a non-rigid ``R`` is applied to the vertices here: pyrender would decompose the node pose
+      into rotation and per-axis scale and draw a different shape.
+    """
+    T = np.asarray(T_cam_from_obj, np.float64)
+    nothing = np.zeros((int(height), int(width)))
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return nothing
+    R, t = T[:3, :3], T[:3, 3]
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)  # (8x3)
+    with np.errstate(over="ignore", invalid="ignore"):
+        c = corners @ R.T + t
+    if not np.isfinite(c).all() or np.abs(c).max() > RENDER_MAX_COORD_MM:
+        return nothing
+    if not np.allclose(R.T @ R, np.eye(3), atol=RIGID_ATOL):
+        from geo6dpose.mesh import Mesh
+
+        mesh = Mesh(mesh.vertices @ R.T + t, mesh.faces, name=mesh.name)
+        T = np.eye(4)
+    r = renderer.render([mesh], T[None], K, width=width, height=height, depth_only=True)
     return depth_to_distance(r.depth, K)
 
 

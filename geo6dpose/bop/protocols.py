@@ -246,7 +246,7 @@ def build_priors(dataset: BopDataset, protocol: str, *, detections_path=None,
     else:
         if detections_path is None:
             raise ConfigError(f"protocol {protocol} needs a CNOS detections JSON")
-        dets = load_cnos_detections(detections_path, images=images)
+        dets = load_cnos_detections(detections_path, images=images, obj_ids=dataset.obj_ids)
         priors = (cnos_tgt(dets, targets) if protocol == "cnos-tgt"
                   else cnos_conf(dets, obj_ids=set(dataset.obj_ids)))
     if size_gate:

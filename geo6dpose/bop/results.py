@@ -148,7 +148,8 @@ def _rotation_errors(R: np.ndarray) -> np.ndarray:
 def _validate(table: ResultTable, path, row_label) -> None:
     """DataError naming the row (via ``row_label(i)``) and the field of the first bad value."""
     for field in ("score", "R", "t", "time"):
-        a = getattr(table, field).reshape(len(table), -1)
+        a = getattr(table, field)
+        a = a.reshape(len(table), int(np.prod(a.shape[1:])))  # not -1: a table may be empty
         bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
         if bad.size:
             raise DataError(path, f"{row_label(bad[0])}: field '{field}' is not finite")

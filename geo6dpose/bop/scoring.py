@@ -467,8 +467,11 @@ def vsd_errors(p: _Problem, results: ResultTable, dataset: BopDataset, workers: 
 
 def average_time_per_image(results: ResultTable) -> float:
     """bop_toolkit's ``bop19_average_time_per_image``: mean of the first time seen per image of
-    the result file; -1 when the file has no estimates or any time is negative (unknown)."""
-    if len(results) == 0 or np.any(results.time < 0):
+    the result file; -1 when the file has no estimates or any time is negative (unknown).
+
+    A NaN or infinite time also means unknown (-1) here, where bop_toolkit would average it into
+    a NaN / inf that ``scores_bop19.json`` cannot hold as valid JSON."""
+    if len(results) == 0 or np.any(results.time < 0) or not np.all(np.isfinite(results.time)):
         return -1.0
     key = results.scene_id.astype(np.int64) * (1 << 32) + results.im_id.astype(np.int64)
     _, first = np.unique(key, return_index=True)

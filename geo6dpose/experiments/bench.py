@@ -17,6 +17,11 @@ analytically:
   correspondence ``21 + 8 ceil(log2 M)`` (one distance per kd-tree level), at the fp32 rate.
 * crop: bytes of the warped crops and masks (written once, source read once) over the bandwidth.
 
+Precision (``PRECISIONS``): on LM-O image 3 (GT masks) each backbone / matching dtype pair is
+compared with fp32: templates chosen, rotation / translation / MSSD deltas and AR (classical,
+real poses), and, where poses are all fallbacks (ViT-B with random weights), the matching itself
+(top-k overlap, identical nearest neighbours and mutual flags).
+
 The machine may be shared: each number is the best of several repeats and the load average is
 recorded. Timings of CUDA work call ``torch.cuda.synchronize``. Outputs: ``<out>/results.json``,
 ``<out>/results.md`` (``results_cuda.*`` on a GPU) and, for full runs,
@@ -192,6 +197,22 @@ def bench_matching(device, timer, machine, quick: bool, log) -> dict:
 
         return timer.best(run, reps)
 
+    def float16_storage(V, ns, seed=0):
+        """What the estimator runs: the flat float16 database packed once (pack_flat) and upcast
+        per chunk for float32 matmuls, paired with the packed-float32 call it replaced."""
+        from geo6dpose.inference.matching import match_layout, pack_flat
+
+        tmpl, valid, total = synthetic_bank(V, D, seed)
+        counts = valid.sum(1).numpy()
+        flat = tmpl[valid].half()  # prefix-valid rows in template order = the database layout
+        lay = pack_flat(flat, np.concatenate([[0], np.cumsum(counts)]), torch.float16, device)
+        scene = l2_normalize(torch.randn(ns, D, generator=torch.Generator().manual_seed(seed + 1))).to(device)
+        t16 = tmpl.to(device)
+        ref32 = lambda: mutual_nearest_neighbours(scene, t16, valid.to(device), normalize=False)
+        t, t32 = timer.paired(lambda: match_layout(scene, lay), ref32, reps)
+        return {"seconds": t, "packed_float32_seconds": t32, "ratio_to_packed_float32": t / t32,
+                "mib": lay.desc.numel() * 2 / 2**20, "packed_float32_mib": lay.desc.numel() * 4 / 2**20}
+
     for name in ("float32", "bfloat16"):
         r = one(ref_v, ref_ns, name)
         r["matmul_only_seconds"] = matmul_only(ref_v, ref_ns, name)
@@ -204,6 +225,7 @@ def bench_matching(device, timer, machine, quick: bool, log) -> dict:
             out["scaling_nv"].append({"dtype": name, **one(V, ref_ns, name)})
         for ns in nss:
             out["scaling_ns"].append({"dtype": name, **one(ref_v, ns, name)})
+    out["reference_float16_storage"] = float16_storage(ref_v, ref_ns)
     a = synthetic_bank(ref_v, D, 0)
     scene = l2_normalize(torch.randn(ref_ns, D, generator=torch.Generator().manual_seed(1)))
     m32 = mutual_nearest_neighbours(scene, a[0], a[1], normalize=False)
@@ -304,9 +326,11 @@ def pose_differences(ds, a, b) -> list[dict]:
         pts = M.hull_points(ds.model_eval_points(pa.obj_id))
         syms = M.symmetry_transforms(info)
         Ta, Tb, Tg = pa.T_cam_from_obj, pb.T_cam_from_obj, gt[pa.obj_id]
-        cos = np.clip((np.trace(Ta[:3, :3].T @ Tb[:3, :3]) - 1) / 2, -1, 1)
+        # chordal form ||Ra - Rb||_F = 2 sqrt(2) sin(angle / 2): exactly 0 for equal matrices, where
+        # the trace form reads float32 non-orthonormality (~1e-7) as a ~0.02 deg rotation
+        chord = np.linalg.norm(Ta[:3, :3] - Tb[:3, :3]) / (2 * np.sqrt(2))
         mssd = lambda X, Y: float(M.mssd(X[:3, :3], X[:3, 3], Y[:3, :3], Y[:3, 3], pts, syms))
-        out.append({"obj_id": pa.obj_id, "rotation_deg": float(np.degrees(np.arccos(cos))),
+        out.append({"obj_id": pa.obj_id, "rotation_deg": float(np.degrees(2 * np.arcsin(min(chord, 1.0)))),
                     "translation_mm": float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3])),
                     "mssd_mm": mssd(Ta, Tb), "same_template": pa.template_index == pb.template_index,
                     "mssd_to_gt_fp32_mm": mssd(Ta, Tg), "mssd_to_gt_bf16_mm": mssd(Tb, Tg),
@@ -314,11 +338,13 @@ def pose_differences(ds, a, b) -> list[dict]:
     return out
 
 
-def image_floors(res, est, priors, depth, K, machine, dtype_name: str) -> dict:
+def image_floors(res, est, priors, depth, K, machine) -> dict:
     """Per-stage floors of one ``estimate_image`` result (sums over its instances)."""
     from geo6dpose.inference.crop import scene_cloud
 
-    peak = machine["matmul"][dtype_name]["peak_gflops"] * 1e9
+    # backbone and matching precisions are separate settings: each stage at its own dtype's peak
+    peak_b = machine["matmul"][est.cfg.dtype]["peak_gflops"] * 1e9
+    peak = machine["matmul"][est.cfg.matching_dtype]["peak_gflops"] * 1e9
     rate32 = machine["matmul"]["float32"]["peak_gflops"] * 1e9
     bb = est.backbone
     n_crops = len(res.poses)
@@ -328,7 +354,7 @@ def image_floors(res, est, priors, depth, K, machine, dtype_name: str) -> dict:
         f["backbone"] = (None, None, None)
     else:
         f["backbone"] = (n_crops * vit_flops(bb.grid ** 2 + 1 + bb.spec.registers, bb.feature_dim, bb.layer),
-                         None, peak)
+                         None, peak_b)
     fl = {k: 0.0 for k in ("pca", "matching", "ransac", "wae")}
     by = {k: 0.0 for k in fl}
     it = est.cfg.ransac_iterations
@@ -339,7 +365,7 @@ def image_floors(res, est, priors, depth, K, machine, dtype_name: str) -> dict:
         fl["pca"] += 2.0 * ns * d_in * d_out
         total = int(db.counts().sum())
         fl["matching"] += 2.0 * ns * total * d_out
-        by["matching"] += total * d_out * _dtype(dtype_name).itemsize
+        by["matching"] += total * d_out * 2  # packed once in float16 (fp32 matching) or bfloat16
         if p.fallback is None:
             # C of the selected template stands in for the top-k mean (not exposed per template)
             corr = np.full(est.cfg.top_k, p.n_correspondences)
@@ -376,7 +402,7 @@ def timing_only_vit_databases(dbs: dict, feature_dim: int, seed: int = 0) -> dic
     return out
 
 
-def time_image(est, rgb, depth, K, inst, priors, machine, name, repeats, label, weights, log) -> tuple:
+def time_image(est, rgb, depth, K, inst, priors, machine, repeats, label, weights, log) -> tuple:
     """Best-of-``repeats`` per-stage times of ``est`` on one image, next to their floors."""
     bw = machine["copy_bandwidth_gbs"] * 1e9
     est.estimate_image(rgb, depth, K, inst)  # warm-up: numba, padded databases
@@ -385,7 +411,7 @@ def time_image(est, rgb, depth, K, inst, priors, machine, name, repeats, label, 
         r = est.estimate_image(rgb, depth, K, inst)
         best = r if best is None or r.time_s < best.time_s else best
         stages = {s: min(stages[s], r.stage_s[s]) for s in STAGE_NAMES}
-    floors = image_floors(best, est, priors, depth, K, machine, name)
+    floors = image_floors(best, est, priors, depth, K, machine)
     n = len(inst)
     rec = {s: record(stages[s], *floors[s][:2], floors[s][2], bw, per="image",
                      per_instance_seconds=stages[s] / n) for s in STAGE_NAMES}
@@ -399,12 +425,79 @@ def time_image(est, rgb, depth, K, inst, priors, machine, name, repeats, label, 
     return rec, best
 
 
-def bench_image(ds, device, timer, machine, quick: bool, cache: Path, vit_db_dir: Path | None, log) -> dict:
-    """Per-stage times of the estimator on LM-O image 3 (GT masks), per backbone and dtype.
+#: Precision settings compared on the real image: (backbone dtype, matching dtype). Template
+#: descriptors are stored as float16 in every case (the database format) and upcast for float32
+#: matching, which is exact (tests/test_matching.py), so storage is not a separate variant.
+PRECISIONS = {"fp32": ("float32", "float32"), "bf16 backbone": ("bfloat16", "float32"),
+              "bf16 matching": ("float32", "bfloat16"), "bf16 both": ("bfloat16", "bfloat16")}
 
-    Classical: the real databases of all objects (cached onboarding). ViT-B (random weights):
-    the real ViT-B database of the onboarded object for accuracy (fp32 vs bf16) and its
-    instance's timing, and :func:`timing_only_vit_databases` for the whole image.
+
+def image_ar(ds, res) -> float:
+    """BOP'19 AR (mean of VSD, MSSD, MSPD recalls) of one ``estimate_image`` result on image 3."""
+    from geo6dpose.bop.results import PoseEstimate, ResultTable
+    from geo6dpose.bop.scoring import evaluate
+
+    targets = [t for t in ds.targets() if (t.scene_id, t.im_id) == (SCENE, IMAGE)]
+    rows = [PoseEstimate(SCENE, IMAGE, p.obj_id, p.score, p.T_cam_from_obj[:3, :3], p.T_cam_from_obj[:3, 3],
+                         res.time_s) for p in res.poses]
+    ev = evaluate(ds, ResultTable.from_estimates(rows), targets=targets, progress=False)
+    return float(ev.average_recall)
+
+
+def instance_matches(est, rgb, depth, K, inst):
+    """The estimator's matching step for one instance, outside it: (MatchResult, scores (V,)).
+
+    Mirrors ``Geo6DPoseEstimator._estimate_instance`` up to the template scores (crop, scene
+    patches with depth, backbone in ``est.cfg.dtype``, PCA, MNN in ``est.cfg.matching_dtype``),
+    so precision variants can be compared where poses cannot (all fallbacks).
+    """
+    from geo6dpose.features.patches import foreground_patches
+    from geo6dpose.inference import crop as cropping
+    from geo6dpose.inference.matching import match_layout, template_scores
+
+    bb, g, P = est.backbone, est.backbone.grid, est.backbone.patch_size
+    db = est.databases[inst.obj_id]
+    cam = cropping.crop_camera(K, inst.mask, depth, est.objects[inst.obj_id].diameter, est.object_px, bb.input_size)
+    crop = torch.from_numpy(cropping.warp(rgb, cam)[None]).permute(0, 3, 1, 2).float() / 255.0
+    feat = bb.extract(crop, dtype=est.dtype)[0]
+    fg = foreground_patches(cropping.warp(np.asarray(inst.mask, bool), cam, nearest=True), g, P)
+    has_depth, _ = cropping.scene_patch_points(cam, est.uv_crop, inst.mask, depth, K)
+    idx = torch.from_numpy(np.nonzero(fg & has_depth)[0])
+    desc = db.pca.project(feat.reshape(g * g, -1)[idx].float())
+    m = match_layout(desc, est.templates(inst.obj_id)[0], dtype=est.matching_dtype)
+    return m, template_scores(m, len(idx), est.cfg.gamma)
+
+
+def match_agreement(ref, other, k: int) -> dict:
+    """How much of fp32's matching (``ref = (MatchResult, scores)``) another precision keeps."""
+    (ma, sa), (mb, sb) = ref, other
+    ta, tb = set(torch.topk(sa, k).indices.tolist()), set(torch.topk(sb, k).indices.tolist())
+    return {"nearest_identical": float((ma.scene_to_template == mb.scene_to_template).float().mean()),
+            "mutual_identical": float((ma.mutual == mb.mutual).float().mean()),
+            "mutual_matches_fp32": int(ma.count.sum()), "mutual_matches": int(mb.count.sum()),
+            "top_k_overlap": len(ta & tb) / k, "same_best_template": int(sa.argmax()) == int(sb.argmax())}
+
+
+def precision_study(ds, runs: dict, ar: bool) -> dict:
+    """Each precision variant against fp32: per-instance deltas, summary, and (when ``ar``) AR."""
+    out = {}
+    for name, res in runs.items():
+        d = pose_differences(ds, runs["fp32"], res)
+        out[name] = {"instances": d, "same_template": sum(x["same_template"] for x in d), "n": len(d),
+                     "max_rotation_deg": max(x["rotation_deg"] for x in d),
+                     "max_translation_mm": max(x["translation_mm"] for x in d),
+                     "max_mssd_mm": max(x["mssd_mm"] for x in d),
+                     "ar": image_ar(ds, res) if ar else None}
+    return out
+
+
+def bench_image(ds, device, timer, machine, quick: bool, cache: Path, vit_db_dir: Path | None, log) -> dict:
+    """Per-stage times of the estimator on LM-O image 3 (GT masks), per backbone and precision.
+
+    Classical: the real databases of all objects (cached onboarding); its backbone is numpy, so
+    "bf16 backbone" is fp32 there and only matching precision is compared. ViT-B (random weights):
+    the real ViT-B database of the onboarded object for the precision study and its instance's
+    timing, and :func:`timing_only_vit_databases` for the whole image.
     """
     from geo6dpose.features.backbones import load_backbone
     from geo6dpose.inference.estimator import Geo6DPoseEstimator, InstanceInput
@@ -421,13 +514,15 @@ def bench_image(ds, device, timer, machine, quick: bool, cache: Path, vit_db_dir
     log(f"  templates of {len(obj_ids)} objects, classical (cache {cache})")
     dirs = onboard_for_image(ds, obj_ids, CLASSICAL, onb, device, "float32", cache, log)
     runs = {}
-    for name in ("float32", "bfloat16"):
-        est = load_estimator(ds, next(iter(dirs.values())).parent, InferenceConfig(device=str(device), dtype=name),
-                             obj_ids)
+    for name in ("fp32", "bf16 matching"):
+        bdt, mdt = PRECISIONS[name]
+        cfg = InferenceConfig(device=str(device), dtype=bdt, matching_dtype=mdt)
+        est = load_estimator(ds, next(iter(dirs.values())).parent, cfg, obj_ids)
         out["templates_per_object"] = est.databases[obj_ids[0]].num_templates
-        out[f"classical/{name}"], runs[name] = time_image(est, rgb, depth, K, inst, priors, machine, name, reps,
-                                                          f"classical/{name}", "weight-free", log)
-    out["classical/bf16_vs_fp32"] = pose_differences(ds, runs["float32"], runs["bfloat16"])
+        key = f"classical/{'float32' if name == 'fp32' else 'bf16 matching'}"
+        out[key], runs[name] = time_image(est, rgb, depth, K, inst, priors, machine, reps, key, "weight-free",
+                                          log)
+    out["classical/precision"] = precision_study(ds, runs, ar=True)
     if quick:
         return out
     vit = load_backbone(VITB, device)
@@ -435,10 +530,11 @@ def bench_image(ds, device, timer, machine, quick: bool, cache: Path, vit_db_dir
     objects = object_models(ds, obj_ids, InferenceConfig().wae_model_points, InferenceConfig().seed)
     tdbs = timing_only_vit_databases(dbs, vit.feature_dim)
     label = "dinov2_vitb14"
-    for name in ("float32", "bfloat16"):
-        est = Geo6DPoseEstimator(tdbs, objects, vit, InferenceConfig(device=str(device), dtype=name),
+    for name in ("fp32", "bf16 backbone", "bf16 both"):
+        bdt, mdt = PRECISIONS[name]
+        est = Geo6DPoseEstimator(tdbs, objects, vit, InferenceConfig(device=str(device), dtype=bdt, matching_dtype=mdt),
                                  float(onb.object_px))
-        out[f"{label}/{name}"], _ = time_image(est, rgb, depth, K, inst, priors, machine, name, reps,
+        out[f"{label}/{name}"], _ = time_image(est, rgb, depth, K, inst, priors, machine, reps,
                                                f"{label}/{name}", TIMING_ONLY + "; matching on the classical "
                                                "templates with a random 768->256 projection", log)
     if vit_db_dir is not None:
@@ -446,19 +542,53 @@ def bench_image(ds, device, timer, machine, quick: bool, cache: Path, vit_db_dir
         one = [i for i in inst if i.obj_id == db.obj_id]
         one_p = [p for p in priors if p.obj_id == db.obj_id]
         obj = {db.obj_id: objects[db.obj_id]}
-        res = {}
-        for name in ("float32", "bfloat16"):
-            est = Geo6DPoseEstimator({db.obj_id: db}, obj, vit, InferenceConfig(device=str(device), dtype=name),
+        res, matches = {}, {}
+        for name in PRECISIONS:
+            bdt, mdt = PRECISIONS[name]
+            est = Geo6DPoseEstimator({db.obj_id: db}, obj, vit,
+                                     InferenceConfig(device=str(device), dtype=bdt, matching_dtype=mdt),
                                      float(onb.object_px))
             out[f"{label}/{name}/obj{db.obj_id}_real_db"], res[name] = time_image(
-                est, rgb, depth, K, one, one_p, machine, name, reps, f"{label}/{name} obj {db.obj_id}, its real "
+                est, rgb, depth, K, one, one_p, machine, reps, f"{label}/{name} obj {db.obj_id}, its real "
                 f"ViT-B database", TIMING_ONLY, log)
-        out[f"{label}/bf16_vs_fp32"] = pose_differences(ds, res["float32"], res["bfloat16"])
+            matches[name] = instance_matches(est, rgb, depth, K, one[0])
+        study = precision_study(ds, res, ar=False)
+        for name in PRECISIONS:  # random weights: every pose is a fallback, so compare the matching
+            study[name]["matching_vs_fp32"] = match_agreement(matches["fp32"], matches[name], TOP_K)
+            study[name]["fallbacks"] = sum(p.fallback is not None for p in res[name].poses)
+        out[f"{label}/precision"] = study
     return out
 
 
 # --------------------------------------------------------------------------- onboarding
-def bench_onboarding(ds, device, timer, quick: bool, keep: Path, log) -> tuple[dict, Path | None]:
+def per_template_features(bb, timer, machine) -> dict:
+    """Backbone seconds per 420 px template (batch of 8, as onboarding runs) next to the floor:
+    fp32, the bf16 path (weights cast once, micro-batches) and plain bf16 autocast of the same
+    net (the former path), each with ``vit_flops / peak`` of its dtype."""
+    x = torch.rand(8, 3, 420, 420, generator=torch.Generator().manual_seed(0)).to(bb.device)
+    flops = vit_flops(bb.grid ** 2 + 1 + bb.spec.registers, bb.feature_dim, bb.layer)
+
+    def autocast():
+        with torch.inference_mode(), torch.autocast(bb.device.type, dtype=torch.bfloat16):
+            bb._forward(x)
+
+    runs = {"float32": (lambda: bb.extract(x), "float32"),
+            "bfloat16": (lambda: bb.extract(x, dtype=torch.bfloat16), "bfloat16"),
+            "bfloat16_autocast": (autocast, "bfloat16")}
+    best = {"float32": timer.best(runs["float32"][0], 1)}
+    for _ in range(4):  # the two bf16 variants interleaved, so load from other processes hits both alike
+        for name in ("bfloat16", "bfloat16_autocast"):
+            best[name] = min(best.get(name, math.inf), timer.best(runs[name][0], 1, warmup=0))
+    out = {}
+    for name, (_, dt) in runs.items():
+        t = best[name] / 8
+        floor = flops / (machine["matmul"][dt]["peak_gflops"] * 1e9)
+        out[name] = {"seconds": t, "floor_seconds": floor, "ratio": t / floor}
+    out["flops"] = flops
+    return out
+
+
+def bench_onboarding(ds, device, timer, machine, quick: bool, keep: Path, log) -> tuple[dict, Path | None]:
     """Onboarding of one LM-O object, fresh (no cache), split into render / features / PCA.
 
     Returns the record and the folder where the ViT-B database was saved (None in quick mode).
@@ -477,8 +607,8 @@ def bench_onboarding(ds, device, timer, quick: bool, keep: Path, log) -> tuple[d
         for label, bcfg, fdt in backbones:
             bb = load_backbone(bcfg, device)
             t = time.perf_counter()
-            db = onboard_object(mesh, oid, diameter, camera, replace(onb, backbone=bcfg), bb, renderer,
-                                feature_dtype=fdt, progress=False)
+            db = onboard_object(mesh, oid, diameter, camera, replace(onb, backbone=bcfg, feature_dtype=fdt), bb,
+                                renderer, progress=False)
             total = time.perf_counter() - t
             out[label] = {**db.meta["timings_s"], "wall": total, "templates": db.num_templates,
                           "feature_dtype": fdt, "storage_mib": db.storage_bytes() / 2**20,
@@ -489,12 +619,7 @@ def bench_onboarding(ds, device, timer, quick: bool, keep: Path, log) -> tuple[d
                 f"pca {db.meta['timings_s']['pca']:.1f})")
             if bcfg.random_init:
                 vit_dir = db.save(keep / f"obj_{oid:06d}")
-                x = torch.rand(8, 3, 420, 420, generator=torch.Generator().manual_seed(0))
-                for name in ("float32", "bfloat16"):  # per-template cost of a batch of 8, both dtypes
-                    tb = timer.best(lambda: bb.extract(x.to(bb.device), dtype=_dtype(name)), 1)
-                    out[label][f"features_per_template_{name}"] = tb / 8
-                flops = vit_flops(bb.grid ** 2 + 1, bb.feature_dim, bb.layer)
-                out[label]["features_flops_per_template"] = flops
+                out[label]["features_per_template"] = per_template_features(bb, timer, machine)
         # render profile of one template view: geometry pass alone, colour at 1x and 2x
         from geo6dpose.onboarding.templates import template_camera, template_poses
 
@@ -516,10 +641,10 @@ def targets(res: dict) -> dict:
     rw = res["ransac_wae"]["ransac_plus_wae_seconds"]
     t["ransac_plus_wae_s_per_instance"] = {"value": rw, "target": 0.05, "met": rw < 0.05}
     img = res.get("image") or {}
-    k = img.get("dinov2_vitb14/bfloat16")
+    k = img.get("dinov2_vitb14/bf16 backbone")
     if k:
         v = k["total"]["per_instance_seconds"]
-        t["vitb_bf16_s_per_instance"] = {"value": v, "target": 1.0, "met": v < 1.0, "weights": TIMING_ONLY}
+        t["vitb_bf16_backbone_s_per_instance"] = {"value": v, "target": 1.0, "met": v < 1.0, "weights": TIMING_ONLY}
     onb = (res.get("onboarding") or {}).get("dinov2_vitb14")
     if onb:
         t["onboarding_vitb_s"] = {"value": onb["wall"], "target": 60.0, "met": onb["wall"] < 60.0}
@@ -553,12 +678,36 @@ def markdown(res: dict) -> str:
                      + f" | {_fmt(v['total']['seconds'])} | {_fmt(v['total']['per_instance_seconds'])} |")
         L += ["", f"{img['instances']} instances, {img['templates_per_object']} templates per object. "
               "Cells: time / floor (ratio).", ""]
-        for key, v in img.items():
-            if key.endswith("bf16_vs_fp32"):
-                L += [f"bf16 vs fp32 poses ({key.split('/')[0]}): max rotation "
-                      f"{max(d['rotation_deg'] for d in v):.3f} deg, max translation "
-                      f"{max(d['translation_mm'] for d in v):.3f} mm, max MSSD {max(d['mssd_mm'] for d in v):.3f} mm, "
-                      f"same template on {sum(d['same_template'] for d in v)}/{len(v)}.", ""]
+        L += ["### Precision vs fp32 on this image (GT masks)", "",
+              "Template descriptors are stored float16 in every row (the database format) and upcast "
+              "for float32 matching, which is exact (tests/test_matching.py). The classical backbone is "
+              "numpy, so for it only the matching precision varies. The ViT-B rows use random weights: "
+              "they show how far each precision moves this pipeline's choices, not accuracy.", "",
+              "| backbone | variant (backbone / matching) | same template | max rotation deg | "
+              "max translation mm | max MSSD mm | AR |", "|---|---|---|---|---|---|---|"]
+        for key, study in img.items():
+            if not key.endswith("/precision"):
+                continue
+            for name, v in study.items():
+                bdt, mdt = PRECISIONS[name]
+                L.append(f"| {key.split('/')[0]} | {name} ({bdt} / {mdt}) | {v['same_template']}/{v['n']} | "
+                         f"{v['max_rotation_deg']:.3f} | {v['max_translation_mm']:.3f} | {v['max_mssd_mm']:.3f} | "
+                         + ("-" if v["ar"] is None else f"{100 * v['ar']:.1f}") + " |")
+        L.append("")
+        vit = img.get("dinov2_vitb14/precision")
+        if vit:
+            L += [f"ViT-B (random weights) poses are fallbacks in every variant "
+                  f"({', '.join(str(v['fallbacks']) for v in vit.values())} of 1), so its matching is compared "
+                  f"instead, against fp32 (top-{TOP_K} template overlap, identical nearest template patch / "
+                  "mutual flag over all templates x scene patches, mutual matches):", "",
+                  "| variant | top-k overlap | same best template | nearest identical | mutual identical | "
+                  "mutual matches (fp32) |", "|---|---|---|---|---|---|"]
+            for name, v in vit.items():
+                a = v["matching_vs_fp32"]
+                L.append(f"| {name} | {a['top_k_overlap']:.2f} | {a['same_best_template']} | "
+                         f"{a['nearest_identical']:.4f} | {a['mutual_identical']:.4f} | "
+                         f"{a['mutual_matches']} ({a['mutual_matches_fp32']}) |")
+            L.append("")
     mt = res["matching"]
     L += ["## Matching kernel (synthetic banks, D = 256)", "", "| dtype | N_V | N_s | sum N_i | ms | floor ms | ratio |",
           "|---|---|---|---|---|---|---|"]
@@ -568,6 +717,12 @@ def markdown(res: dict) -> str:
     L += ["", "Reference problem vs its own chunked matmuls timed alone (same duration, so machine load "
           "biases both alike): " + ", ".join(f"{k} {v['seconds'] * 1e3:.0f} ms vs {v['matmul_only_seconds'] * 1e3:.0f} ms "
                                             f"({v['ratio_to_matmul_only']:.2f}x)" for k, v in mt["reference"].items()) + "."]
+    f16 = mt.get("reference_float16_storage")
+    if f16:
+        L += ["", f"Float32 matching on float16 storage (what inference keeps: {f16['mib']:.0f} MiB instead of "
+              f"{f16['packed_float32_mib']:.0f} MiB, upcast per chunk): {f16['seconds'] * 1e3:.0f} ms vs "
+              f"{f16['packed_float32_seconds'] * 1e3:.0f} ms on a packed float32 copy "
+              f"({f16['ratio_to_packed_float32']:.2f}x), identical matches."]
     rw = res["ransac_wae"]
     L += ["", "## RANSAC + WAE (synthetic top-15, 1000 iterations)", "",
           f"RANSAC {_fmt(rw['ransac']['seconds'])} ms (floor {_fmt(rw['ransac']['floor_seconds'], nd=2)} ms), "
@@ -580,6 +735,13 @@ def markdown(res: dict) -> str:
             if isinstance(v, dict) and "templates" in v:
                 L.append(f"| {k} ({v['weights']}, {v['feature_dtype']}) | {v['templates']} | {v['render']:.1f} | "
                          f"{v['features']:.1f} | {v['pca']:.1f} | {v['wall']:.1f} |")
+        vf = (onb.get("dinov2_vitb14") or {}).get("features_per_template")
+        if vf:
+            L += ["", "ViT-B backbone per 420 px template (batch of 8, layer 9): "
+                  + ", ".join(f"{k} {v['seconds'] * 1e3:.0f} ms (floor {v['floor_seconds'] * 1e3:.0f} ms, "
+                              f"{v['ratio']:.1f}x)" for k, v in vf.items() if isinstance(v, dict))
+                  + ". Floor = FLOPs / matmul peak; attention's softmax (88 M exponentials per template "
+                  "at layer 9) is not in it."]
         rp = onb["render_profile_s"]
         L += ["", "Render of one 420 px template: geometry pass " + _fmt(rp["geometry_only"]) + " ms, with colour 1x "
               + _fmt(rp["colour_1x"]) + " ms, 2x supersampled " + _fmt(rp["colour_2x"]) + " ms.", ""]
@@ -626,7 +788,7 @@ def bench_command(out: Path, device: str = "cpu", quick: bool = False, log=print
     else:
         with tempfile.TemporaryDirectory(prefix="geo6d-bench-vit-") as keep:
             log("[bench 4/6] onboarding of one LM-O object (fresh)")
-            res["onboarding"], vit_dir = bench_onboarding(ds, dev, timer, quick, Path(keep), log)
+            res["onboarding"], vit_dir = bench_onboarding(ds, dev, timer, res["machine"], quick, Path(keep), log)
             log(f"[bench 5/6] real LM-O image {SCENE}/{IMAGE}, GT masks, per stage")
             res["image"] = bench_image(ds, dev, timer, res["machine"], quick, cache, vit_dir, log)
     scratch.cleanup()
@@ -635,7 +797,11 @@ def bench_command(out: Path, device: str = "cpu", quick: bool = False, log=print
     if res["onboarding"]:
         storage = {k: v["storage_mib"] for k, v in res["onboarding"].items() if isinstance(v, dict) and "storage_mib" in v}
     res["memory"] = {"peak_rss_mib": peak_rss_mib(), "template_storage_mib": storage,
-                     "padded_fp32_mib_per_396_templates": 396 * 400 * 256 * 4 / 2**20}
+                     # inference keeps one descriptor copy per object, packed float16 (was: a padded
+                     # float32 copy, V x N_max x 256 x 4 B, plus a packed float32 one)
+                     "packed_descriptors_mib_per_object": {k: v["templates"] * v["mean_patches"] * 256 * 2 / 2**20
+                                                           for k, v in (res["onboarding"] or {}).items()
+                                                           if isinstance(v, dict) and "mean_patches" in v}}
     res["targets"] = targets(res)
     res["load_average"]["end"] = list(os.getloadavg())
     res["bench_seconds"] = time.perf_counter() - t0
@@ -644,7 +810,10 @@ def bench_command(out: Path, device: str = "cpu", quick: bool = False, log=print
     write_json(out / f"{stem}.json", res)
     with atomic_write(out / f"{stem}.md") as f:
         f.write(markdown(res))
-    if not quick:
-        write_json(out / "history" / f"{res['created'][:10]}-{dev.type}.json", res)
+    if not quick:  # a second run on the same day keeps the first: history entries are records
+        hist = out / "history" / f"{res['created'][:10]}-{dev.type}.json"
+        if hist.exists():
+            hist = hist.with_name(f"{res['created'][:10]}-{res['created'][11:19].replace(':', '')}-{dev.type}.json")
+        write_json(hist, res)
     log(f"wrote {out / stem}.json and {out / stem}.md in {res['bench_seconds']:.0f} s")
     return res

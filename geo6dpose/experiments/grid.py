@@ -39,6 +39,7 @@ SYNTHETIC = "synth"
 TINY_MAX_TEMPLATES = 1000  # CI budget: onboarding costs ~0.1-0.2 s per template per object on 2 cores
 TINY_ABLATION_OBJECTS = (9,)  # LM-O duck (visib 0.96): one onboarding per density fits CI
 SYNTHETIC_SCENES = {"n_scenes": 2, "images_per_scene": 2, "seed": 0}  # the tiny grid's synthetic set
+ICP_ROW = "Geo6DPose + ICP (ours)"  # Table 1's row with the ICP refiner (no paper value)
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,14 @@ class RunSpec:
     def key(self, subset: str) -> str:
         return config_hash({"dataset": self.dataset, "subset": subset, "protocol": self.protocol,
                             "objects": self.objects,
-                            "onboarding": to_dict(self.onboarding), "inference": to_dict(self.inference)})
+                            "onboarding": to_dict(self.onboarding), "inference": _inference_key(self.inference)})
+
+
+def _inference_key(inf: InferenceConfig) -> dict:
+    """The inference settings that determine a run's result: without a refiner its ``refine_*``
+    settings change nothing, so they stay out of the key (runs cached before they existed stay valid)."""
+    d = to_dict(inf)
+    return {k: v for k, v in d.items() if not k.startswith("refine")} if inf.refine == "none" else d
 
 
 @dataclass
@@ -126,6 +134,8 @@ def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[R
             i = paper.DATASETS.index(d) if d in paper.DATASETS else None
             add("Geo6DPose DINOv2b-256 L9 a25d60 k15", d, main, onb, inf,
                 paper.TABLE1["Geo6DPose"]["ar"][i] if i is not None else None, paper.TABLE1["Geo6DPose"]["time"])
+            # not in the paper (its named next step): the same run with ICP after selection
+            add(ICP_ROW, d, main, onb, replace(inf, refine="icp"))
     elif table == "2":
         onb, inf = _cfg("dinov2_vitb14")
         for proto in ("cnos-conf", "cnos-tgt", "gt"):
@@ -160,6 +170,12 @@ def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[R
     else:
         raise ConfigError(f"unknown table {table!r}; tables are 1-6")
     return specs
+
+
+def with_refiner(spec: RunSpec, refine: str = "icp") -> RunSpec:
+    """The same run with a refiner after pose selection (row suffixed `` + ICP``; no paper value)."""
+    return replace(spec, row=f"{spec.row} + {refine.upper()}", inference=replace(spec.inference, refine=refine),
+                   paper_ar=None, paper_time=None)
 
 
 def with_weight_free_standins(specs: list[RunSpec], weights_available) -> list[RunSpec]:

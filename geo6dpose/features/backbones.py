@@ -46,13 +46,18 @@ import torch.nn.functional as F
 from geo6dpose.config import BackboneConfig
 from geo6dpose.errors import ConfigError, DataError, WeightsError
 from geo6dpose.features import classical
-from geo6dpose.features.vit import DinoViT, ViTArch, interpolate_pos_embed
-from geo6dpose.io import atomic_write
+from geo6dpose.features.vit import Bf16ViT, DinoViT, ViTArch, interpolate_pos_embed
+from geo6dpose.io import atomic_write, read_image
 
 CROP_PATCH_PX = 14  # crop pixels per grid cell, for every backbone (see module docstring)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RANDOM_INIT_SEED = 0
+#: Crops per bf16 forward pass of the compact ViT. Measured on the 2-core AVX-512/AMX machine
+#: (ViT-B, layer 9, 420 px, 1/2/4/8 crops): 2 is fastest, 8 ~1.2x slower per crop. Likely cause
+#: (not profiled further): 2-crop activations (2 x 901 x 3072 bf16 = 11 MB) are reused by the
+#: allocator, 8-crop ones (44 MB, above glibc's mmap threshold) are page-faulted on every op.
+BF16_MICRO_BATCH = 2
 _DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/{arch}/{arch}{reg}_pretrain.pth"
 
 
@@ -132,7 +137,8 @@ class Backbone:
 
     def __init__(self, spec: BackboneSpec, input_size: int, feature_dim: int, weights_label: str,
                  forward: Callable[[torch.Tensor], torch.Tensor], device: torch.device,
-                 layer: int | None, final_norm: bool | None):
+                 layer: int | None, final_norm: bool | None,
+                 forward_bf16: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.name = spec.name
         self.spec = spec
         self.input_size = input_size
@@ -145,6 +151,7 @@ class Backbone:
         self.weights_label = weights_label
         self.device = device
         self._forward = forward
+        self._forward_bf16 = forward_bf16
 
     def __repr__(self) -> str:
         return (f"Backbone({self.name}, layer={self.layer}, final_norm={self.final_norm}, "
@@ -156,7 +163,9 @@ class Backbone:
         Args:
             images (Bx3xSxS): float RGB in [0, 1], S = ``input_size``, any device (moved to the
                 backbone's). ImageNet normalisation happens inside.
-            dtype: ``torch.float32``, or ``torch.bfloat16`` to run under bf16 autocast.
+            dtype: ``torch.float32``, or ``torch.bfloat16``: the compact DINOv2 ViT runs its bf16
+                path (:class:`geo6dpose.features.vit.Bf16ViT`, weights cast once, in micro-batches
+                of ``BF16_MICRO_BATCH``); transformers models run under bf16 autocast.
 
         Returns:
             (B x grid x grid x D) float32 on the backbone's device.
@@ -170,9 +179,12 @@ class Backbone:
         x = images.to(self.device, torch.float32)
         if self.network_size != s:
             x = F.interpolate(x, size=(self.network_size,) * 2, mode="bilinear", align_corners=False)
-        with torch.inference_mode(), torch.autocast(self.device.type, dtype=torch.bfloat16,
-                                                    enabled=dtype == torch.bfloat16):
-            feats = self._forward(x)
+        with torch.inference_mode():
+            if dtype == torch.bfloat16 and self._forward_bf16 is not None:
+                feats = torch.cat([self._forward_bf16(c) for c in x.split(BF16_MICRO_BATCH)])
+            else:
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+                    feats = self._forward(x)
         return feats.float().reshape(images.shape[0], self.grid, self.grid, -1)
 
 
@@ -219,9 +231,13 @@ def load_backbone(cfg: BackboneConfig, device: str | torch.device = "cpu") -> Ba
     else:
         net, label = _load_weights(spec, cfg.weights)
     net = net.to(device).eval().requires_grad_(False)
-    forward = _vit_forward(net, cfg.layer, cfg.final_norm) if isinstance(net, DinoViT) else \
-        _hf_forward(net, spec, cfg.layer, cfg.final_norm)
-    return Backbone(spec, cfg.image_size, spec.embed_dim, label, forward, device, cfg.layer, cfg.final_norm)
+    if isinstance(net, DinoViT):
+        forward, forward_bf16 = _vit_forward(net, cfg.layer, cfg.final_norm), \
+            _vit_forward_bf16(net, cfg.layer, cfg.final_norm)
+    else:
+        forward, forward_bf16 = _hf_forward(net, spec, cfg.layer, cfg.final_norm), None
+    return Backbone(spec, cfg.image_size, spec.embed_dim, label, forward, device, cfg.layer, cfg.final_norm,
+                    forward_bf16)
 
 
 def _normalise(x: torch.Tensor) -> torch.Tensor:
@@ -232,6 +248,18 @@ def _normalise(x: torch.Tensor) -> torch.Tensor:
 
 def _vit_forward(net: DinoViT, layer: int, final_norm: bool) -> Callable[[torch.Tensor], torch.Tensor]:
     return lambda x: net.patch_features(_normalise(x), layer, final_norm)
+
+
+def _vit_forward_bf16(net: DinoViT, layer: int, final_norm: bool) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The bf16 forward; its weight copy is made on first use (fp32-only users never pay for it)."""
+    fast: list[Bf16ViT] = []
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        if not fast:
+            fast.append(Bf16ViT(net, layer))
+        return fast[0].patch_features(_normalise(x), final_norm)
+
+    return forward
 
 
 def _hf_forward(net, spec: BackboneSpec, layer: int, final_norm: bool) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -319,13 +347,34 @@ def _describe_checkpoint(sd: dict) -> str:
     return f" (the file looks like {' / '.join(fits)})" if fits else ""
 
 
+def _unreadable_checkpoint(source, spec: BackboneSpec, e: Exception) -> WeightsError:
+    """One-line WeightsError for a checkpoint that ``torch.load(weights_only=True)`` refuses.
+
+    torch's own message spans several lines and suggests ``weights_only=False``, i.e. running
+    whatever the file's pickle says: never do that with downloaded data.
+    """
+    fetch = f"fetch the official weights with: make weights BACKBONE={spec.name}"
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    detail = lines[0] if lines else ""
+    for i, ln in enumerate(lines):  # torch: "... WeightsUnpickler error: <why>" (why maybe on the next line)
+        if "WeightsUnpickler error:" in ln:
+            why = ln.split("WeightsUnpickler error:", 1)[1].strip() or (lines[i + 1] if i + 1 < len(lines) else "")
+            detail = why.split(". Please", 1)[0]
+            break
+    if detail.startswith("Unsupported global"):  # a well-formed pickle asking for a class or function
+        return WeightsError(f"{source}: refused to unpickle: the checkpoint holds more than tensors "
+                            f"({detail}); only plain state dicts load (weights_only=True); {fetch}")
+    return WeightsError(f"{source}: not a readable torch checkpoint ({type(e).__name__}: {detail}); {fetch}")
+
+
 def _load_official(spec: BackboneSpec, path: Path) -> DinoViT:
-    try:
+    try:  # weights_only: tensors and plain containers only, never arbitrary pickled objects
         sd = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # any unpickling / zip failure means the same thing to the user
-        raise WeightsError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: {e})") from None
+        raise _unreadable_checkpoint(path, spec, e) from None
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise WeightsError(f"{path}: expected a state dict of tensors (an official *_pretrain.pth)")
+        raise WeightsError(f"{path}: expected a state dict of tensors (an official *_pretrain.pth); "
+                           f"fetch it with: make weights BACKBONE={spec.name}")
     with torch.device("meta"):  # parameters come from the file: skip the random initialisation
         net = DinoViT(spec.vit_arch())
     expected = net.state_dict()
@@ -362,7 +411,10 @@ def _load_hf(spec: BackboneSpec, source: str):
                            f"does not fit {spec.name} {expect}")
     cls = {"dinov2": transformers.Dinov2Model, "dinov2_with_registers": transformers.Dinov2WithRegistersModel,
            "dinov3_vit": transformers.DINOv3ViTModel}[want]
-    net, info = cls.from_pretrained(source, local_files_only=True, output_loading_info=True)
+    try:  # weights_only (transformers' default, made explicit): a pickled .bin may hold only tensors
+        net, info = cls.from_pretrained(source, local_files_only=True, output_loading_info=True, weights_only=True)
+    except Exception as e:  # unpickling refused, truncated safetensors, ...: one line, no traceback
+        raise _unreadable_checkpoint(source, spec, e) from None
     # the mask token only serves masked-image training; everything else must be in the file
     missing = [k for k in info["missing_keys"] if "mask_token" not in k]
     if missing or info["mismatched_keys"]:
@@ -414,9 +466,7 @@ def read_rgb(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "file not found")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DataError(path, "not a readable image")
+    bgr = read_image(path, cv2.IMREAD_COLOR)  # DataError naming the file if truncated / broken
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 

@@ -228,3 +228,92 @@ class DinoViT(nn.Module):
             t = self.norm(t)
         return t[:, 1 + self.arch.registers:]
 
+
+
+@dataclass(frozen=True)
+class _Bf16Block:
+    """One block's weights for :class:`Bf16ViT`: matmul weights in bf16, LayerNorm affines in fp32.
+
+    The layer scales are folded into the output projections (``gamma * W``, ``gamma * b``), so
+    the residual update is a single in-place add of the bf16 projection into the fp32 stream.
+    """
+
+    norm1: tuple[torch.Tensor, torch.Tensor]
+    qkv: tuple[torch.Tensor, torch.Tensor]
+    proj: tuple[torch.Tensor, torch.Tensor]
+    norm2: tuple[torch.Tensor, torch.Tensor]
+    ffn_in: tuple[torch.Tensor, torch.Tensor]
+    ffn_out: tuple[torch.Tensor, torch.Tensor]
+
+
+class Bf16ViT:
+    """bf16 inference of the first ``layer`` blocks of a :class:`DinoViT`, weights cast once.
+
+    Numerics are those of bf16 autocast where it matters: every matmul (patch embedding, qkv,
+    projections, MLP) takes bf16 operands with fp32 accumulation, attention runs on bf16 q, k, v
+    (``scaled_dot_product_attention``; its CPU kernel accumulates in fp32), LayerNorm in fp32,
+    GELU/SwiGLU in bf16 (as autocast leaves them). Unlike autocast, the residual stream stays fp32
+    from the start (autocast keeps the embedding in bf16 until the first layer scale promotes it),
+    weights are cast once instead of on every call, and q, k, v are made contiguous before
+    attention (2 threads, 2 crops: ~1.7x faster than the kernel on the strided view, copy included).
+
+    The weights are a snapshot taken at construction: build a new one after editing the net.
+    """
+
+    def __init__(self, net: DinoViT, layer: int):
+        if not 1 <= layer <= net.arch.depth:
+            raise ValueError(f"layer {layer} outside 1..{net.arch.depth}")
+        bf = torch.bfloat16
+        self.arch, self.layer = net.arch, layer
+        with torch.no_grad():
+            f32 = lambda m: (m.weight.detach().float().clone(), m.bias.detach().float().clone())
+            b16 = lambda m, g=None: (m.weight.detach().to(bf).clone() if g is None else (m.weight * g[:, None]).to(bf),
+                                     m.bias.detach().to(bf).clone() if g is None else (m.bias * g).to(bf))
+            self.blocks = []
+            for blk in net.blocks[:layer]:
+                g1, g2 = blk.ls1.gamma.detach().float(), blk.ls2.gamma.detach().float()
+                ffn_in, ffn_out = (blk.mlp.w12, blk.mlp.w3) if self.arch.ffn == "swiglu" else (blk.mlp.fc1, blk.mlp.fc2)
+                self.blocks.append(_Bf16Block(f32(blk.norm1), b16(blk.attn.qkv), b16(blk.attn.proj, g1),
+                                              f32(blk.norm2), b16(ffn_in), b16(ffn_out, g2)))
+            self.patch = b16(net.patch_embed.proj)
+            self.cls_token = net.cls_token.detach().float().clone()
+            self.pos_embed = net.pos_embed.detach().float().clone()
+            self.register_tokens = net.register_tokens.detach().float().clone() if self.arch.registers else None
+            self.norm = f32(net.norm)
+        self._pos_cache: dict[tuple[int, int], torch.Tensor] = {}
+
+    def _pos(self, gh: int, gw: int) -> torch.Tensor:
+        if (gh, gw) not in self._pos_cache:  # the bicubic resampling is the same for every call
+            self._pos_cache[(gh, gw)] = interpolate_pos_embed(self.pos_embed, gh, gw, self.arch.interpolate_offset,
+                                                              self.arch.interpolate_antialias)
+        return self._pos_cache[(gh, gw)]
+
+    def patch_features(self, x: torch.Tensor, final_norm: bool) -> torch.Tensor:
+        """Like :meth:`DinoViT.patch_features` (``x (Bx3xHxW)`` normalised, float32) in bf16.
+
+        Returns:
+            (Bx(H/p*W/p)xD) float32 patch tokens.
+        """
+        bf, a = torch.bfloat16, self.arch
+        b, _, h, w = x.shape
+        p, d = a.patch_size, a.embed_dim
+        patches = F.conv2d(x.to(bf), *self.patch, stride=p).flatten(2).transpose(1, 2).float()
+        t = torch.cat((self.cls_token.expand(b, -1, -1), patches), dim=1) + self._pos(h // p, w // p)
+        if a.registers:
+            t = torch.cat((t[:, :1], self.register_tokens.expand(b, -1, -1), t[:, 1:]), dim=1)
+        n, heads = t.shape[1], a.heads
+        for blk in self.blocks:
+            y = F.layer_norm(t, (d,), *blk.norm1, eps=1e-6).to(bf)
+            qkv = F.linear(y, *blk.qkv).view(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4).contiguous()
+            y = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(b, n, d)
+            t.add_(F.linear(y, *blk.proj))
+            y = F.linear(F.layer_norm(t, (d,), *blk.norm2, eps=1e-6).to(bf), *blk.ffn_in)
+            if a.ffn == "swiglu":
+                y1, y2 = y.chunk(2, dim=-1)
+                y = F.silu(y1) * y2
+            else:
+                y = F.gelu(y)
+            t.add_(F.linear(y, *blk.ffn_out))
+        if final_norm:
+            t = F.layer_norm(t, (d,), *self.norm, eps=1e-6)
+        return t[:, 1 + a.registers:]

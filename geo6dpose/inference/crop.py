@@ -22,6 +22,10 @@ import numpy as np
 from geo6dpose.geometry import backproject
 
 BOX_FRACTION = 0.75  # typical ratio of a template's box side to d_px (views vary ~0.55-1.0)
+# Smallest crop focal, as a fraction of the crop size S: a near-zero range (depth 1e-30 mm) would
+# give f ~ 0, a crop spanning ~180 degrees and a singular homography. 0.05 S caps the crop's field of
+# view at 2 atan(10) ~ 169 degrees; no real instance comes near it (LM-O crops: f ~ 3-8 S).
+MIN_FOCAL_FRACTION = 0.05
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,7 @@ def crop_camera(K: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, diame
     else:
         f_img = 0.5 * (K[0, 0] + K[1, 1])
         f = f_img * BOX_FRACTION * object_px / max(u1 - u0 + 1, v1 - v0 + 1)
+    f = max(f, MIN_FOCAL_FRACTION * size)
     c = (size - 1) / 2.0
     K_crop = np.array([[f, 0, c], [0, f, c], [0, 0, 1.0]])
     H = K_crop @ R_crop_from_cam @ Kinv

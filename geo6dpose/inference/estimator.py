@@ -18,7 +18,7 @@ Confidence (the CSV ``score`` that BOP's top-inst_count selection uses):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -27,12 +27,14 @@ from geo6dpose.config import InferenceConfig
 from geo6dpose.features.patches import foreground_patches, patch_centres
 from geo6dpose.geometry import make_transform
 from geo6dpose.inference import crop as cropping
-from geo6dpose.inference.matching import mutual_nearest_neighbours, template_scores, top_k_templates
+from geo6dpose.inference.inputs import prepare_inputs
+from geo6dpose.inference.matching import match_layout, pack_flat, template_scores, top_k_templates
 from geo6dpose.inference.ransac import ransac_kabsch
+from geo6dpose.inference.refine import IcpParams, RefineResult, check_refiner, load_open3d, refine_pose
 from geo6dpose.inference.wae import select_hypothesis, weighted_alignment_error
 from geo6dpose.onboarding.database import TemplateDatabase
 
-STAGES = ("crop", "backbone", "pca", "matching", "ransac", "wae")
+STAGES = ("crop", "backbone", "pca", "matching", "ransac", "wae", "refine")
 
 
 @dataclass(frozen=True)
@@ -53,7 +55,9 @@ class PoseResult:
         fallback: None, or why the geometric pipeline could not produce the pose.
         template_index: the template the pose came from (-1 if none).
         n_scene_points: N_s.  n_correspondences / n_inliers: of the selected hypothesis.
-        wae: its Weighted Alignment Error (mm; inf when undefined).
+        wae: its Weighted Alignment Error (mm; inf when undefined); of the refined pose when refined.
+        refinement: None when ``InferenceConfig.refine == "none"`` or the pose is a fallback; else the
+            refiner's outcome (applied / rejected / skipped, why, ICP statistics, its time).
     """
 
     obj_id: int
@@ -66,6 +70,7 @@ class PoseResult:
     n_inliers: int = 0
     wae: float = float("inf")
     det_score: float = 1.0
+    refinement: RefineResult | None = None
 
 
 @dataclass
@@ -82,6 +87,17 @@ class ObjectModel:
     diameter: float
     model_points: np.ndarray  # (P x 3) CAD points for the WAE denominator (seeded subsample)
     centre: np.ndarray  # (3,) the point templates look at (model box centre)
+    surface_points: np.ndarray | None = None  # (Qx3) area-uniform surface samples for ICP (seeded)
+    surface_normals: np.ndarray | None = None  # (Qx3) their unit face normals
+
+
+def _torch_dtype(field_name: str, name: str) -> torch.dtype:
+    from geo6dpose.errors import ConfigError
+
+    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    if name not in dtypes:
+        raise ConfigError(f"InferenceConfig.{field_name} must be float32 or bfloat16, got {name!r}")
+    return dtypes[name]
 
 
 class _Clock:
@@ -109,23 +125,50 @@ class Geo6DPoseEstimator:
     def __init__(self, databases: dict[int, TemplateDatabase], objects: dict[int, ObjectModel], backbone,
                  cfg: InferenceConfig = InferenceConfig(), object_px: float | None = None):
         self.cfg, self.backbone, self.objects, self.databases = cfg, backbone, objects, databases
+        if check_refiner(cfg.refine) == "icp":
+            load_open3d()  # its ~1 s import would otherwise land in the first instance's refine time
         self.device = torch.device(cfg.device)
-        self.dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[cfg.dtype]
+        self.dtype = _torch_dtype("dtype", cfg.dtype)  # backbone
+        self.matching_dtype = _torch_dtype("matching_dtype", cfg.matching_dtype)
         first = next(iter(databases.values()))
         self.object_px = object_px or float(first.meta.get("config", {}).get("object_px", 336.0))
-        self._padded = {}
+        self._templates: dict[int, tuple] = {}
         g, P = backbone.grid, backbone.patch_size
         self.uv_crop = patch_centres(g, P)
 
     def padded(self, obj_id: int):
-        if obj_id not in self._padded:
-            self._padded[obj_id] = self.databases[obj_id].padded(self.device, self.dtype)
-        return self._padded[obj_id]
+        """The object's templates as padded tensors in the matching dtype (for notebooks; built
+        on each call: inference itself keeps only :meth:`templates`)."""
+        return self.databases[obj_id].padded(self.device, self.matching_dtype)
+
+    def templates(self, obj_id: int):
+        """(packed descriptors, padded geometry) of one object, made once and kept on the device.
+
+        The descriptors are held once, packed for matching (:func:`pack_flat`), in the database's
+        float16 when matching runs in float32 (upcast per chunk: the same similarities as a
+        float32 copy, half the memory), else in the matching dtype; the geometry (valid mask,
+        model-frame patch centres) is padded V x N_max.
+        """
+        if obj_id not in self._templates:
+            db = self.databases[obj_id]
+            store = torch.float16 if (self.matching_dtype == torch.float32 and db.descriptors.dtype == np.float16) \
+                else self.matching_dtype
+            self._templates[obj_id] = (pack_flat(db.descriptors, db.offsets, store, self.device),
+                                       db.padded_geometry(self.device))
+        return self._templates[obj_id]
 
     def estimate_image(self, rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray,
                        instances: list[InstanceInput]) -> ImageResult:
-        """Poses of all ``instances`` in one RGB-D image (``rgb (HxWx3) uint8``, ``depth (HxW)`` mm)."""
+        """Poses of all ``instances`` in one RGB-D image (``rgb (HxWx3) uint8``, ``depth (HxW)`` mm).
+
+        Inputs are first brought to canonical form by :func:`geo6dpose.inference.inputs.prepare_inputs`
+        (grayscale/RGBA/16-bit colour, NaN/inf/negative/huge depth -> 0, K and mask checks); what
+        cannot be used raises a one-line :class:`geo6dpose.inference.inputs.InputError` naming it.
+        """
         t_start = time.perf_counter()
+        known = [o for o in self.databases if o in self.objects]
+        canon = prepare_inputs(rgb, depth, K, instances, known)
+        rgb, depth, K, instances = canon.rgb, canon.depth, canon.K, canon.instances
         clock = _Clock(self.device)
         S = self.backbone.input_size
         t = time.perf_counter()
@@ -169,9 +212,9 @@ class Geo6DPoseEstimator:
         idx = torch.from_numpy(np.nonzero(use)[0]).to(self.device)
         desc = db.pca.project(feat.reshape(g * g, -1)[idx].float())
         t = clock("pca", t)
-        tpl = self.padded(inst.obj_id)
+        layout, tpl = self.templates(inst.obj_id)
         # both sides are unit-norm already (PCAProjection.project normalises)
-        match = mutual_nearest_neighbours(desc, tpl.descriptors, tpl.valid, dtype=self.dtype, normalize=False)
+        match = match_layout(desc, layout, dtype=self.matching_dtype)
         scores = template_scores(match, len(idx), cfg.gamma)
         if cfg.dense_prefilter_k:
             # Table 5's dense pre-filter: rank by mean best similarity of every scene patch
@@ -208,14 +251,36 @@ class Geo6DPoseEstimator:
                                            torch.as_tensor(K, device=dev))
         best = select_hypothesis(wae, torch.as_tensor(hyp.n_inliers).cpu().numpy(),
                                  torch.as_tensor(hyp.valid).cpu().numpy(), cfg.selector)
-        clock("wae", t)
+        t = clock("wae", t)
         if best is None:
             return self._fallback(inst, cam, db, int(top[0]), n_s, "no hypothesis with a finite WAE", depth, K,
                                   float(scores[top[0]]))
         w = float(wae[best])
+        T_best = T[best].cpu().numpy().astype(np.float64)
+        refinement = None
+        if cfg.refine == "icp":
+            refinement = self._refine(T_best, w, obj, cloud, src[best].cpu().numpy(), valid[best].cpu().numpy(),
+                                      mask, K)
+            clock("refine", t)
+            T_best, w = refinement.T_cam_from_obj, refinement.wae
         conf = 1.0 / (1.0 + w / tau) if np.isfinite(w) else 1e-6
-        return PoseResult(inst.obj_id, T[best].cpu().numpy().astype(np.float64), conf, None, int(top[best]), n_s,
-                          int(valid[best].sum()), int(torch.as_tensor(hyp.n_inliers)[best]), w, inst.det_score)
+        return PoseResult(inst.obj_id, T_best, conf, None, int(top[best]), n_s, int(valid[best].sum()),
+                          int(torch.as_tensor(hyp.n_inliers)[best]), w, inst.det_score, refinement)
+
+    def _refine(self, T_coarse, wae_coarse, obj: ObjectModel, cloud, corr_model, corr_valid, mask, K) -> RefineResult:
+        """ICP after selection; the WAE test uses the selected hypothesis' correspondences
+        ``corr_model (Nx3)``, ``corr_valid (N,)`` and the same scene cloud the selection used."""
+        t0 = time.perf_counter()
+        model_points = obj.model_points
+
+        def wae_of(T_cam_from_obj):
+            return float(weighted_alignment_error(T_cam_from_obj[None], corr_model[None], corr_valid[None], cloud,
+                                                  model_points, mask, K)[0])
+
+        r = refine_pose(T_coarse, obj.surface_points, obj.surface_normals, cloud, obj.diameter,
+                        IcpParams.from_config(self.cfg), wae_of=wae_of, wae_coarse=wae_coarse,
+                        check_points=model_points)
+        return replace(r, time_s=time.perf_counter() - t0)
 
     def _fallback(self, inst, cam, db, tpl_index, n_s, reason, depth, K, tpl_score: float = 0.0) -> PoseResult:
         """Best template's rotation at the instance's range, on the ray through the mask centre."""

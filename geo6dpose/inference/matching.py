@@ -8,7 +8,10 @@ For template ``i`` with descriptors ``p_i^q`` and scene descriptors ``p_s^j`` (c
 
 All templates of one object are matched in one call. The ``Ns x sum(N_i)`` similarity matrix is
 never materialised: the valid template rows are packed once per database (sorted by patch count,
-no padding) and processed in contiguous chunks whose similarity block stays in cache. On CPU one
+no padding) and processed in contiguous chunks whose similarity block stays in cache. The packed
+copy may be stored in a narrower dtype than the matmul's (the database's float16): each chunk is
+then upcast into one reused buffer right before its matmul, which gives the same similarities as
+a float32 copy of the float16 values at half the memory. On CPU one
 numba pass over the block produces the row-argmax (scene -> template), the column-argmax
 (template -> scene) and the mutual flags; elsewhere (CUDA) torch reductions do the same. Ties go
 to the lowest index on both sides, exactly like ``numpy.argmax``. Cost: the matmul
@@ -66,7 +69,8 @@ class TemplateLayout:
     ``2 Ns sum(N_i) D`` FLOPs.
 
     Attributes:
-        desc: (sum N_i x D) packed descriptors in the matmul dtype.
+        desc: (sum N_i x D) packed descriptors, in the matmul dtype or a narrower storage dtype
+            (upcast chunk by chunk, see the module docstring).
         order: (V',) int64 numpy, original index of each packed template (those with N_i > 0).
         offsets: (V'+1,) int64 numpy, packed template k owns rows offsets[k]:offsets[k+1].
         rows: (V x Nmax) int64, padded row of each packed position (None when every template's
@@ -106,6 +110,33 @@ def pack_templates(template_desc: torch.Tensor, template_valid: torch.Tensor, dt
     packed = l2_normalize(packed.float()) if normalize else packed
     offsets = np.concatenate([[0], np.cumsum(counts[order])]).astype(np.int64)
     return TemplateLayout(packed.to(dtype).contiguous(), order, offsets, rows, counts)
+
+
+def pack_flat(descriptors, offsets, dtype: torch.dtype, device: str | torch.device = "cpu") -> TemplateLayout:
+    """:class:`TemplateLayout` straight from a database's flat storage (no padded copy).
+
+    Args:
+        descriptors: (P x D) rows of all templates, template i owning ``offsets[i]:offsets[i+1]``
+            (numpy or torch; :class:`TemplateDatabase` order). Stored as given in ``dtype``
+            (e.g. float16 storage for float32 matching), not renormalised.
+        offsets: (V + 1,) int.
+
+    The packed positions of a template are its rows in order, so ``scene_to_template`` indexes
+    ``TemplateDatabase.template(i)`` rows directly (``rows`` is None).
+    """
+    offsets = np.asarray(offsets, np.int64)
+    counts = np.diff(offsets)
+    order = np.argsort(-counts, kind="stable")
+    order = order[counts[order] > 0]
+    idx = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in order]) if len(order) else \
+        np.zeros(0, np.int64)
+    if isinstance(descriptors, torch.Tensor):
+        packed = descriptors[torch.from_numpy(idx).to(descriptors.device)]
+    else:  # index in numpy: a memory-mapped database is read once, in packed order
+        packed = torch.from_numpy(np.ascontiguousarray(np.asarray(descriptors)[idx]))
+    packed = packed.to(device=device, dtype=dtype).contiguous()
+    return TemplateLayout(packed, order, np.concatenate([[0], np.cumsum(counts[order])]).astype(np.int64), None,
+                          counts)
 
 
 _layouts: dict[int, tuple] = {}
@@ -239,12 +270,27 @@ def mutual_nearest_neighbours(scene_desc: torch.Tensor, template_desc: torch.Ten
                          f"{tuple(template_desc.shape[:2])}")
     if backend not in ("auto", "numba", "torch"):
         raise ConfigError(f"unknown matching backend '{backend}' (auto, numba, torch)")
+    lay = _cached_layout(template_desc, template_valid, dtype, normalize)
+    return match_layout(scene_desc, lay, chunk=chunk, dtype=dtype, normalize=normalize, backend=backend)
+
+
+def match_layout(scene_desc: torch.Tensor, lay: TemplateLayout, *, chunk: int | None = None,
+                 dtype: torch.dtype = torch.float32, normalize: bool = False, backend: str = "auto") -> MatchResult:
+    """:func:`mutual_nearest_neighbours` against an already packed :class:`TemplateLayout`.
+
+    ``lay.desc`` is matched as stored (``normalize`` applies to the scene only); when its dtype
+    is narrower than ``dtype`` each chunk is upcast before its matmul.
+    """
+    if backend not in ("auto", "numba", "torch"):
+        raise ConfigError(f"unknown matching backend '{backend}' (auto, numba, torch)")
+    if scene_desc.ndim != 2 or lay.desc.shape[1] != scene_desc.shape[1]:
+        raise ValueError(f"expected scene (Ns x {lay.desc.shape[1]}), got {tuple(scene_desc.shape)}")
     dev = scene_desc.device
     use_numba = backend == "numba" or (backend == "auto" and dev.type == "cpu")
     if use_numba and dev.type != "cpu":
         raise ConfigError("matching backend 'numba' needs CPU tensors")
-    ns, V = scene_desc.shape[0], template_desc.shape[0]
-    lay = _cached_layout(template_desc, template_valid, dtype, normalize)
+    ns, V = scene_desc.shape[0], len(lay.counts)
+    convert = lay.desc.dtype != dtype  # storage dtype (e.g. float16) converted chunk by chunk
     s2t = torch.full((V, ns), -1, dtype=torch.int64, device=dev)
     sim = torch.full((V, ns), float("-inf"), dtype=torch.float32, device=dev)
     mutual = torch.zeros((V, ns), dtype=torch.bool, device=dev)
@@ -258,6 +304,7 @@ def mutual_nearest_neighbours(scene_desc: torch.Tensor, template_desc: torch.Ten
         # faults and zeroing on every matmul.
         width = max(int(lay.offsets[b] - lay.offsets[a]) for a, b in chunks)
         block = torch.empty(ns * width, dtype=dtype, device=dev)
+        tbuf = torch.empty(width * lay.desc.shape[1], dtype=dtype, device=dev) if convert else None
         if use_numba:
             nb_dtype = np.int32 if dtype == torch.float32 else np.int16
             neg = nb_dtype(0x7FFFFFFF if nb_dtype == np.int32 else 0x7FFF)
@@ -272,7 +319,10 @@ def mutual_nearest_neighbours(scene_desc: torch.Tensor, template_desc: torch.Ten
             mut_t = torch.empty((len(lay.order), ns), dtype=torch.bool, device=dev)
         for a, b in chunks:
             o0, o1 = int(lay.offsets[a]), int(lay.offsets[b])
-            S = torch.mm(scene, lay.desc[o0:o1].T, out=block[: ns * (o1 - o0)].view(ns, o1 - o0))
+            tmpl = lay.desc[o0:o1]
+            if convert:
+                tmpl = tbuf[: tmpl.numel()].view(tmpl.shape).copy_(tmpl)
+            S = torch.mm(scene, tmpl.T, out=block[: ns * (o1 - o0)].view(ns, o1 - o0))
             if use_numba:
                 if dtype == torch.float32:
                     bits = S.numpy().view(np.int32)

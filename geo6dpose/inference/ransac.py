@@ -192,7 +192,9 @@ def _fit(src, dst, idx, n, R, t, work):  # pragma: no cover - numba
         lo = (i1 + 1) % 3
     i2 = 3 - i1 - lo
     lam1, lam2 = lam[i1], lam[i2]
-    if lam1 <= 0 or lam2 <= 1e-20 * lam1:
+    # Jacobi's eigenvalues are exact to ~1e-15 lam1: below 1e-10 lam1 the second singular pair is
+    # noise (collinear or coincident points, e.g. many patches on 3 pixels of a tiny object).
+    if lam1 <= 0 or lam2 <= 1e-10 * lam1:
         return False
     for a in range(3):
         u1[a] = E[a, i1]
@@ -201,6 +203,16 @@ def _fit(src, dst, idx, n, R, t, work):  # pragma: no cover - numba
     for b in range(3):  # v_k = H^T u_k / s_k
         v1[b] = (H[0, b] * u1[0] + H[1, b] * u1[1] + H[2, b] * u1[2]) / s1
         v2[b] = (H[0, b] * u2[0] + H[1, b] * u2[1] + H[2, b] * u2[2]) / s2
+    # Gram-Schmidt: a no-op up to rounding for a well-conditioned H; keeps R a rotation when it is not
+    n1 = np.sqrt(v1[0] * v1[0] + v1[1] * v1[1] + v1[2] * v1[2])
+    v1 /= n1
+    d12 = v1[0] * v2[0] + v1[1] * v2[1] + v1[2] * v2[2]
+    for b in range(3):
+        v2[b] -= d12 * v1[b]
+    n2 = np.sqrt(v2[0] * v2[0] + v2[1] * v2[1] + v2[2] * v2[2])
+    if n2 <= 1e-6:
+        return False
+    v2 /= n2
     u3x, u3y, u3z = u1[1] * u2[2] - u1[2] * u2[1], u1[2] * u2[0] - u1[0] * u2[2], u1[0] * u2[1] - u1[1] * u2[0]
     v3x, v3y, v3z = v1[1] * v2[2] - v1[2] * v2[1], v1[2] * v2[0] - v1[0] * v2[2], v1[0] * v2[1] - v1[1] * v2[0]
     u3 = (u3x, u3y, u3z)
@@ -261,10 +273,16 @@ def _fit3(src, dst, i0, i1, i2, R, t):  # pragma: no cover - numba
     v1x, v1y, v1z = c * g1[0] + s * g2[0], c * g1[1] + s * g2[1], c * g1[2] + s * g2[2]
     v2x, v2y, v2z = -s * g1[0] + c * g2[0], -s * g1[1] + c * g2[1], -s * g1[2] + c * g2[2]
     l1 = np.sqrt(v1x * v1x + v1y * v1y + v1z * v1z)
+    if l1 <= 0:
+        return False
+    v1 = (v1x / l1, v1y / l1, v1z / l1)
+    # Gram-Schmidt (a no-op up to rounding): near-collinear scene triangles otherwise leave
+    # v1.v2 ~ 1e-6 and R R^T off the identity by as much
+    d12 = v1[0] * v2x + v1[1] * v2y + v1[2] * v2z
+    v2x, v2y, v2z = v2x - d12 * v1[0], v2y - d12 * v1[1], v2z - d12 * v1[2]
     l2 = np.sqrt(v2x * v2x + v2y * v2y + v2z * v2z)
     if l2 <= 1e-10 * l1:
         return False
-    v1 = (v1x / l1, v1y / l1, v1z / l1)
     v2 = (v2x / l2, v2y / l2, v2z / l2)
     u3 = (u1[1] * u2[2] - u1[2] * u2[1], u1[2] * u2[0] - u1[0] * u2[2], u1[0] * u2[1] - u1[1] * u2[0])
     v3 = (v1[1] * v2[2] - v1[2] * v2[1], v1[2] * v2[0] - v1[0] * v2[2], v1[0] * v2[1] - v1[1] * v2[0])

@@ -37,14 +37,20 @@ def find_databases(templates: str | Path) -> dict[int, Path]:
     return {int(p.parent.name.split("_")[1]): p.parent for p in dirs}
 
 
-def object_models(dataset, obj_ids, n_points: int, seed: int) -> dict[int, ObjectModel]:
+def object_models(dataset, obj_ids, n_points: int, seed: int, surface_points: int = 0) -> dict[int, ObjectModel]:
+    """``{obj_id: ObjectModel}``: ``n_points`` seeded model points for the WAE and, when
+    ``surface_points > 0``, that many seeded surface samples with normals for the ICP refiner."""
+    from geo6dpose.inference.refine import surface_samples
+
     out = {}
     for oid in obj_ids:
         mesh = dataset.model(oid)
         pts = dataset.model_eval_points(oid)
         if len(pts) > n_points:
             pts = pts[np.sort(np.random.default_rng(seed).choice(len(pts), n_points, replace=False))]
-        out[oid] = ObjectModel(dataset.models_info[oid].diameter, np.asarray(pts, np.float32), model_centre(mesh))
+        surf, normals = surface_samples(mesh.vertices, mesh.faces, surface_points, seed) if surface_points else (None, None)
+        out[oid] = ObjectModel(dataset.models_info[oid].diameter, np.asarray(pts, np.float32), model_centre(mesh),
+                               surf, normals)
     return out
 
 
@@ -64,7 +70,8 @@ def load_estimator(dataset, templates: str | Path, cfg: InferenceConfig = Infere
         raise ConfigError(f"{templates}: databases were built with different backbones")
     if backbone is None:
         backbone = load_backbone(from_dict(BackboneConfig, next(iter(bcfgs.values()))), device=cfg.device)
-    objects = object_models(dataset, obj_ids, cfg.wae_model_points, cfg.seed)
+    objects = object_models(dataset, obj_ids, cfg.wae_model_points, cfg.seed,
+                            cfg.refine_surface_points if cfg.refine != "none" else 0)
     object_px = float(next(iter(dbs.values())).meta["config"]["object_px"])
     return Geo6DPoseEstimator(dbs, objects, backbone, cfg, object_px)
 
@@ -81,7 +88,7 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
     """
     from geo6dpose.bop.results import PoseEstimate, write_results_csv
 
-    rows, images, fallbacks = [], [], Counter()
+    rows, images, fallbacks, refined = [], [], Counter(), Counter()
     stage_total = dict.fromkeys(STAGES, 0.0)
     keys = sorted(priors)
     for scene_id, im_id in tqdm(keys, desc=f"estimate {dataset.name}", unit="img", disable=not progress):
@@ -100,7 +107,10 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
             per.append({"obj_id": p.obj_id, "score": p.score, "fallback": p.fallback, "template": p.template_index,
                         "n_scene_points": p.n_scene_points, "n_correspondences": p.n_correspondences,
                         "n_inliers": p.n_inliers, "wae": p.wae if np.isfinite(p.wae) else None,
-                        "det_score": p.det_score})
+                        "det_score": p.det_score,
+                        "refine": p.refinement.summary() if p.refinement is not None else None})
+            if p.refinement is not None:
+                refined[p.refinement.status] += 1
         for s in STAGES:
             stage_total[s] += res.stage_s[s]
         images.append({"scene_id": scene_id, "im_id": im_id, "time_s": res.time_s, "stages_s": res.stage_s,
@@ -113,6 +123,7 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
         "mean_time_per_image_s": float(np.mean([i["time_s"] for i in images])) if images else None,
         "mean_stage_s": {s: v / n for s, v in stage_total.items()},
         "fallbacks": dict(fallbacks), "n_fallbacks": int(sum(fallbacks.values())),
+        "refine_outcomes": dict(refined),  # applied / rejected / skipped counts (empty when refine is off)
         "inference_config": to_dict(estimator.cfg), "backbone": estimator.backbone.name,
         "backbone_weights": estimator.backbone.weights_label,
         "onboarding_config": next(iter(estimator.databases.values())).meta.get("config"),
@@ -147,6 +158,7 @@ def estimate_command(a) -> dict:
     priors = protocols.build_priors(ds, protocol, detections_path=None if a.detections == "gt" else a.detections,
                                     targets=[t for t in targets if (t.scene_id, t.im_id) in chosen],
                                     size_gate=a.size_gate)
-    cfg = replace(InferenceConfig(), selector=a.selector, top_k=a.top_k, device=a.device)
+    cfg = replace(InferenceConfig(), selector=a.selector, top_k=a.top_k, device=a.device,
+                  refine=getattr(a, "refine", "none"))
     est = load_estimator(ds, a.templates, cfg)
     return estimate_dataset(ds, est, priors, a.out, extra_info={"protocol": protocol, "detections": a.detections})

@@ -6,8 +6,12 @@ config, the template camera and the model file, so any change re-onboards and no
 from __future__ import annotations
 
 import hashlib
+import queue
+import threading
 import time
+from dataclasses import replace
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -19,13 +23,68 @@ from geo6dpose.features.patches import foreground_patches, patch_points
 from geo6dpose.features.pca import fit_pca
 from geo6dpose.mesh import Mesh
 from geo6dpose.onboarding.database import TemplateDatabase
-from geo6dpose.onboarding.templates import render_templates, template_camera, template_poses
+from geo6dpose.onboarding.templates import TemplateView, render_templates, template_camera, template_poses
 from geo6dpose.provenance import provenance
+
+#: Rendered templates the render thread may hold ahead of the feature extractor.
+_PREFETCH = 16
+
+
+def hashed_config(cfg: OnboardingConfig) -> dict:
+    """The dict that keys a template database: ``to_dict(cfg)`` without ``feature_dtype`` when it
+    is float32 (the field is newer than the float32 caches, whose keys it must not change)."""
+    d = to_dict(cfg)
+    if d.get("feature_dtype") == "float32":
+        del d["feature_dtype"]
+    return d
+
+
+def _prefetched(views: Iterator[TemplateView], renderer, depth: int = _PREFETCH) -> Iterator[TemplateView]:
+    """Iterate ``views`` (a render generator) in a thread that renders ahead of the consumer.
+
+    The GL context is thread-bound: it is released here, made current by the render thread
+    (``Renderer.render`` does on every call) and released again when that thread ends, so the
+    caller's thread can use the renderer afterwards. Rendering then overlaps the feature
+    extraction (a gain when the backbone is on a GPU, see :func:`onboard_object`). Errors in the
+    render thread are re-raised here.
+    """
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    end, stop = object(), threading.Event()
+
+    def work():
+        try:
+            for v in views:
+                if stop.is_set():
+                    return
+                q.put(v)
+            q.put(end)
+        except BaseException as e:  # handed to the consumer, which raises it
+            q.put(e)
+        finally:
+            renderer.release_context()
+
+    renderer.release_context()
+    thread = threading.Thread(target=work, name="geo6d-render", daemon=True)
+    thread.start()
+    try:
+        while (item := q.get()) is not end:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a worker waiting on a full queue
+            try:
+                q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        thread.join()
 
 
 def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntrinsics,
                    cfg: OnboardingConfig, backbone, renderer, *, batch_size: int = 8,
-                   feature_dtype: str = "float32", progress: bool = True) -> TemplateDatabase:
+                   feature_dtype: str | None = None, prefetch: bool | None = None,
+                   progress: bool = True) -> TemplateDatabase:
     """Build the template database of one object.
 
     Args:
@@ -33,10 +92,16 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
         camera: dataset intrinsics (only the focal length is used, see ``template_camera``).
         backbone: a loaded :class:`geo6dpose.features.backbones.Backbone`.
         renderer: a :class:`geo6dpose.render.Renderer`.
-        feature_dtype: ``float32``, or ``bfloat16`` to run the backbone under bf16 autocast
-            (AMX on CPU, ~3x faster for ViT-B; recorded in ``meta``, part of the cache key).
+        feature_dtype: overrides ``cfg.feature_dtype`` (``float32`` | ``bfloat16``); the database's
+            ``meta["config"]`` records the one used.
+        prefetch: render in a background thread, ahead of the feature extraction (same output).
+            None = only when the backbone is not on the CPU: on the 2-core CPU machine the render
+            thread slowed the 2-thread ViT more than it hid (30 ViT-B templates: 6.8 s with,
+            6.2 s without, best of 3), while a GPU backbone leaves the cores to the renderer.
     """
-    dtype = _feature_dtype(feature_dtype)
+    if feature_dtype is not None:
+        cfg = replace(cfg, feature_dtype=feature_dtype)
+    dtype = _feature_dtype(cfg.feature_dtype)
     t0 = time.perf_counter()
     S, P, g = backbone.input_size, backbone.patch_size, backbone.grid
     K_R = template_camera(camera, S)
@@ -44,8 +109,12 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
     feats, pts, pidx, counts = [], [], [], []
     views = render_templates(mesh, poses, K_R, renderer, supersample=cfg.supersample, ambient=cfg.ambient,
                              light_intensity=cfg.light_intensity)
+    if prefetch is None:
+        prefetch = torch.device(getattr(backbone, "device", "cpu")).type != "cpu"
+    if prefetch and hasattr(renderer, "release_context"):
+        views = _prefetched(views, renderer)
     bar = tqdm(total=len(poses), desc=f"onboard obj {obj_id}", unit="tpl", disable=not progress, leave=False)
-    t_render = t_feat = 0.0
+    t_render = t_feat = 0.0  # with prefetch, t_render is the time spent waiting for renders
     while True:
         ts = time.perf_counter()
         batch = [v for _, v in zip(range(batch_size), views)]
@@ -67,11 +136,11 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
     raw = np.concatenate(feats) if feats else np.zeros((0, backbone.feature_dim), np.float16)
     ts = time.perf_counter()
     pca = fit_pca(raw, cfg.pca_dim, seed=cfg.pca_seed)
-    desc = pca.project(torch.from_numpy(raw.astype(np.float32))).numpy().astype(np.float16)
+    desc = pca.project(torch.from_numpy(raw)).numpy().astype(np.float16)  # float16 in, float32 chunks
     t_pca = time.perf_counter() - ts
     meta = {
-        "config": to_dict(cfg), "config_hash": config_hash(cfg), "backbone": backbone.name,
-        "backbone_weights": backbone.weights_label, "feature_dtype": feature_dtype, "diameter": float(diameter),
+        "config": to_dict(cfg), "config_hash": config_hash(hashed_config(cfg)), "backbone": backbone.name,
+        "backbone_weights": backbone.weights_label, "feature_dtype": cfg.feature_dtype, "diameter": float(diameter),
         "num_templates": len(poses), "feature_dim": int(raw.shape[1]), "pca_dim": pca.out_dim,
         "timings_s": {"render": t_render, "features": t_feat, "pca": t_pca, "total": time.perf_counter() - t0},
         **provenance(),
@@ -100,12 +169,19 @@ def _file_digest(path: Path) -> str:
 
 
 def onboarding_key(cfg: OnboardingConfig, camera: CameraIntrinsics, dataset_name: str,
-                   feature_dtype: str = "float32") -> str:
-    """Cache key of a dataset's template databases: config + template focal + dataset name
-    (+ the feature dtype when it is not float32, so float32 keys stay what they were)."""
-    key = {"onboarding": to_dict(cfg), "f": round(camera.f_mean, 6), "dataset": dataset_name}
-    if feature_dtype != "float32":
-        key["feature_dtype"] = feature_dtype
+                   feature_dtype: str | None = None) -> str:
+    """Cache key of a dataset's template databases: config + template focal + dataset name.
+
+    ``cfg.feature_dtype`` (or the ``feature_dtype`` override) enters when it is not float32, in
+    the place the former keyword argument put it, so earlier keys of both dtypes stay valid.
+    """
+    if feature_dtype is not None:
+        cfg = replace(cfg, feature_dtype=feature_dtype)
+    d = hashed_config(cfg)
+    dt = d.pop("feature_dtype", "float32")
+    key = {"onboarding": d, "f": round(camera.f_mean, 6), "dataset": dataset_name}
+    if dt != "float32":
+        key["feature_dtype"] = dt
     return config_hash(key)
 
 
@@ -114,7 +190,7 @@ def database_dir(out: Path, key: str, obj_id: int) -> Path:
 
 
 def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, out: str | Path, *,
-                    device: str = "cpu", backbone=None, feature_dtype: str = "float32",
+                    device: str = "cpu", backbone=None, feature_dtype: str | None = None,
                     progress: bool = True, log=print) -> dict[int, Path]:
     """Onboard objects of a :class:`BopDataset` into ``out``; objects already done are skipped.
 
@@ -132,8 +208,10 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
         raise ConfigError(f"{dataset.name}: unknown object id(s) {unknown}; known: {dataset.obj_ids}")
     scene = dataset.scene_ids[0]
     camera = dataset.camera(scene, dataset.image_ids(scene)[0])
-    _feature_dtype(feature_dtype)
-    key = onboarding_key(cfg, camera, dataset.name, feature_dtype)
+    if feature_dtype is not None:  # the former keyword; the config field is the setting
+        cfg = replace(cfg, feature_dtype=feature_dtype)
+    _feature_dtype(cfg.feature_dtype)
+    key = onboarding_key(cfg, camera, dataset.name)
     todo, done = [], {}
     for oid in obj_ids:
         folder = database_dir(Path(out), key, oid)
@@ -155,7 +233,7 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
             for oid, folder, digest in todo:
                 info = dataset.models_info[oid]
                 db = onboard_object(dataset.model(oid), oid, info.diameter, camera, cfg, backbone, renderer,
-                                    feature_dtype=feature_dtype, progress=progress)
+                                    progress=progress)
                 db.meta["model_digest"] = digest
                 db.meta["dataset"] = dataset.name
                 db.save(folder)
