@@ -23,7 +23,6 @@ error was recorded.
 """
 from __future__ import annotations
 
-import re
 import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
@@ -33,6 +32,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, to_dict
+from geo6dpose.inference.estimator import fallback_kind
 
 PROTOCOLS = ("gt", "cnos-tgt", "cnos-conf")
 SUMMARY_JSON, SUMMARY_MD = "sweep.json", "sweep.md"
@@ -88,11 +88,6 @@ def one_line(e: BaseException) -> str:
     """An exception as ``Type: first line of its message`` (never a traceback)."""
     msg = str(e).strip().splitlines()
     return f"{type(e).__name__}: {msg[0] if msg else ''}".rstrip(": ")
-
-
-def fallback_kind(reason: str) -> str:
-    """A fallback reason with its numbers replaced by N (the grouping key of the summary)."""
-    return re.sub(r"\d+(\.\d+)?", "N", reason)
 
 
 def pose_problem(T: np.ndarray) -> str | None:

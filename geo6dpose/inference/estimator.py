@@ -17,6 +17,7 @@ Confidence (the CSV ``score`` that BOP's top-inst_count selection uses):
 """
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass, field, replace
 
@@ -71,6 +72,12 @@ class PoseResult:
     wae: float = float("inf")
     det_score: float = 1.0
     refinement: RefineResult | None = None
+
+
+def fallback_kind(reason: str) -> str:
+    """A fallback reason with its numbers replaced by N: the key summaries group fallbacks by
+    ("3 valid scene points < 20" and "17 valid scene points < 20" are one kind)."""
+    return re.sub(r"\d+(\.\d+)?", "N", reason)
 
 
 @dataclass

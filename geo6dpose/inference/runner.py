@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 
 from geo6dpose.config import BackboneConfig, InferenceConfig, from_dict, to_dict
 from geo6dpose.errors import ConfigError, DataError
-from geo6dpose.inference.estimator import STAGES, Geo6DPoseEstimator, InstanceInput, ObjectModel
+from geo6dpose.inference.estimator import STAGES, Geo6DPoseEstimator, InstanceInput, ObjectModel, fallback_kind
 from geo6dpose.io import write_json
 from geo6dpose.onboarding.database import TemplateDatabase
 from geo6dpose.onboarding.templates import model_centre
@@ -103,7 +103,7 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
             rows.append(PoseEstimate(scene_id, im_id, p.obj_id, p.score, p.T_cam_from_obj[:3, :3],
                                      p.T_cam_from_obj[:3, 3], res.time_s))
             if p.fallback:
-                fallbacks[p.fallback.split(" <")[0]] += 1
+                fallbacks[fallback_kind(p.fallback)] += 1
             per.append({"obj_id": p.obj_id, "score": p.score, "fallback": p.fallback, "template": p.template_index,
                         "n_scene_points": p.n_scene_points, "n_correspondences": p.n_correspondences,
                         "n_inliers": p.n_inliers, "wae": p.wae if np.isfinite(p.wae) else None,
