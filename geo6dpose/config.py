@@ -97,6 +97,21 @@ class Geo6DConfig:
         return dataclasses.asdict(self)
 
 
+#: Precision names the configs accept (``OnboardingConfig.feature_dtype``, ``InferenceConfig.dtype``
+#: and ``.matching_dtype``).
+DTYPES = ("float32", "bfloat16")
+
+
+def torch_dtype(setting: str, name: str):
+    """The torch dtype of a precision setting; ``setting`` (e.g. ``"InferenceConfig.dtype"``)
+    names it in the one-line ConfigError for an unknown ``name``."""
+    import torch  # config stays importable without torch's import cost
+
+    if name not in DTYPES:
+        raise ConfigError(f"{setting} must be {' or '.join(DTYPES)}, got {name!r}")
+    return getattr(torch, name)
+
+
 def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 

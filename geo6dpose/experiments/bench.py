@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig
+from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, torch_dtype
 from geo6dpose.errors import ConfigError
 from geo6dpose.io import atomic_write, write_json
 
@@ -102,10 +102,6 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def _dtype(name: str) -> torch.dtype:
-    return {"float32": torch.float32, "bfloat16": torch.bfloat16}[name]
-
-
 # --------------------------------------------------------------------------- machine floors
 def vit_flops(tokens: int, dim: int, blocks: int, patch: int = 14) -> float:
     """FLOPs of one ViT forward through ``blocks`` blocks (see module docstring)."""
@@ -122,7 +118,7 @@ def machine_rates(device: torch.device, timer: Timer, quick: bool) -> dict:
               f"vit mlp {tokens}x768 @ 768x3072": (tokens, 768, 3072)}
     rates = {}
     for name in ("float32", "bfloat16"):
-        dt, per = _dtype(name), {}
+        dt, per = torch_dtype("bench dtype", name), {}
         for label, (m, k, n) in shapes.items():
             a = torch.randn(m, k, generator=g).to(device, dt)
             b = torch.randn(n, k, generator=g).to(device, dt)
@@ -160,7 +156,7 @@ def bench_matching(device, timer, machine, quick: bool, log) -> dict:
 
     def one(V, ns, name, seed=0):
         tmpl, valid, total = synthetic_bank(V, D, seed)
-        dt = _dtype(name)
+        dt = torch_dtype("bench dtype", name)
         tmpl, valid = tmpl.to(device, dt), valid.to(device)
         g = torch.Generator().manual_seed(seed + 1)
         scene = l2_normalize(torch.randn(ns, D, generator=g)).to(device)
@@ -173,8 +169,10 @@ def bench_matching(device, timer, machine, quick: bool, log) -> dict:
                       n_v=V, n_s=ns, sum_n_i=total, d=D, paired_reference_gflops=paired_rate / 1e9)
 
     g = torch.Generator().manual_seed(2)
-    ref = {n: (torch.randn(900, D, generator=g).to(device, _dtype(n)), torch.randn(2400, D, generator=g).to(
-        device, _dtype(n))) for n in ("float32", "bfloat16")}
+    ref = {}
+    for n in ("float32", "bfloat16"):
+        dt = torch_dtype("bench dtype", n)
+        ref[n] = (torch.randn(900, D, generator=g).to(device, dt), torch.randn(2400, D, generator=g).to(device, dt))
 
     def matmul_only(V, ns, name, seed=0):
         """The chunked matmuls of the same problem alone (what MNN adds to them is the kernel):
@@ -182,7 +180,7 @@ def bench_matching(device, timer, machine, quick: bool, log) -> dict:
         from geo6dpose.inference.matching import _BLOCK_BYTES, _chunks, pack_templates
 
         tmpl, valid, _ = synthetic_bank(V, D, seed)
-        dt = _dtype(name)
+        dt = torch_dtype("bench dtype", name)
         lay = pack_templates(tmpl.to(device, dt), valid.to(device), dt, normalize=False)
         scene = torch.randn(ns, D, generator=torch.Generator().manual_seed(seed + 1)).to(device, dt)
         chunks = _chunks(np.diff(lay.offsets), ns, dt.itemsize, _BLOCK_BYTES.get(device.type, _BLOCK_BYTES["cuda"]),

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from geo6dpose.config import InferenceConfig
+from geo6dpose.config import InferenceConfig, torch_dtype
 from geo6dpose.features.patches import foreground_patches, patch_centres
 from geo6dpose.geometry import make_transform
 from geo6dpose.inference import crop as cropping
@@ -98,15 +98,6 @@ class ObjectModel:
     surface_normals: np.ndarray | None = None  # (Qx3) their unit face normals
 
 
-def _torch_dtype(field_name: str, name: str) -> torch.dtype:
-    from geo6dpose.errors import ConfigError
-
-    dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-    if name not in dtypes:
-        raise ConfigError(f"InferenceConfig.{field_name} must be float32 or bfloat16, got {name!r}")
-    return dtypes[name]
-
-
 class _Clock:
     def __init__(self, device: torch.device):
         self.sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -135,8 +126,8 @@ class Geo6DPoseEstimator:
         if check_refiner(cfg.refine) == "icp":
             load_open3d()  # its ~1 s import would otherwise land in the first instance's refine time
         self.device = torch.device(cfg.device)
-        self.dtype = _torch_dtype("dtype", cfg.dtype)  # backbone
-        self.matching_dtype = _torch_dtype("matching_dtype", cfg.matching_dtype)
+        self.dtype = torch_dtype("InferenceConfig.dtype", cfg.dtype)  # backbone
+        self.matching_dtype = torch_dtype("InferenceConfig.matching_dtype", cfg.matching_dtype)
         first = next(iter(databases.values()))
         self.object_px = object_px or float(first.meta.get("config", {}).get("object_px", 336.0))
         self._templates: dict[int, tuple] = {}

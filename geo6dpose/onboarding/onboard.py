@@ -18,7 +18,7 @@ import torch
 from tqdm.auto import tqdm
 
 from geo6dpose.camera import CameraIntrinsics
-from geo6dpose.config import OnboardingConfig, config_hash, to_dict
+from geo6dpose.config import OnboardingConfig, config_hash, to_dict, torch_dtype
 from geo6dpose.features.patches import foreground_patches, patch_points
 from geo6dpose.features.pca import fit_pca
 from geo6dpose.mesh import Mesh
@@ -101,7 +101,7 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
     """
     if feature_dtype is not None:
         cfg = replace(cfg, feature_dtype=feature_dtype)
-    dtype = _feature_dtype(cfg.feature_dtype)
+    dtype = torch_dtype("OnboardingConfig.feature_dtype", cfg.feature_dtype)
     t0 = time.perf_counter()
     S, P, g = backbone.input_size, backbone.patch_size, backbone.grid
     K_R = template_camera(camera, S)
@@ -149,15 +149,6 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
                             np.concatenate(pidx) if pidx else np.zeros(0, np.int16),
                             np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), poses,
                             K_R.K, pca, meta)
-
-
-def _feature_dtype(name: str) -> torch.dtype:
-    from geo6dpose.errors import ConfigError
-
-    try:
-        return {"float32": torch.float32, "bfloat16": torch.bfloat16}[name]
-    except KeyError:
-        raise ConfigError(f"onboarding feature dtype must be float32 or bfloat16, got {name!r}") from None
 
 
 def _file_digest(path: Path) -> str:
@@ -210,7 +201,7 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
     camera = dataset.camera(scene, dataset.image_ids(scene)[0])
     if feature_dtype is not None:  # the former keyword; the config field is the setting
         cfg = replace(cfg, feature_dtype=feature_dtype)
-    _feature_dtype(cfg.feature_dtype)
+    torch_dtype("OnboardingConfig.feature_dtype", cfg.feature_dtype)
     key = onboarding_key(cfg, camera, dataset.name)
     todo, done = [], {}
     for oid in obj_ids:
