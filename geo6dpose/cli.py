@@ -196,7 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from geo6dpose.runtime import retain_freed_memory
+
     args = build_parser().parse_args(argv)
+    retain_freed_memory()  # ~10 % faster CPU forwards; see geo6dpose.runtime
     try:
         return args.func(args)
     except Geo6DError as e:

@@ -17,9 +17,10 @@ projection. Both are tested in ``tests/test_render.py``.
 
 Passes:
 
-* colour (skipped with ``depth_only``): pyrender's shader (Lambertian-like PBR material, metallic
+* colour (skipped with ``depth_only``): pyrender's shading (Lambertian-like PBR material, metallic
   0, roughness 1, gamma 2.2 output), an ambient term plus one directional light shining along the
-  optical axis from the camera. With ``supersample = s`` it is drawn at ``s x`` resolution with
+  optical axis from the camera, evaluated by geo6dpose's specialised copy of its formulas
+  (``shaders/mesh.frag``, same pixels, ~3x faster on llvmpipe; see :class:`_GLRenderer`). With ``supersample = s`` it is drawn at ``s x`` resolution with
   ``K`` scaled the way :meth:`CameraIntrinsics.scaled` does (``u' = (u + 0.5) s - 0.5``), so the
   ``s x s`` block of sub-pixels of pixel ``u`` is centred on ``u``; blocks are averaged (area
   downsampling).
@@ -37,6 +38,7 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Sequence
 
 import cv2
@@ -50,6 +52,9 @@ from geo6dpose.mesh import Mesh
 # pyrender picks its OpenGL platform at import time; EGL renders without a display.
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 import pyrender  # noqa: E402
+import pyrender.renderer  # noqa: E402
+from OpenGL import GL  # noqa: E402
+from pyrender.shader_program import ShaderProgramCache  # noqa: E402
 
 #: Directional light intensity that, with ``ambient=0.3``, renders a white surface facing the
 #: camera at full white: pyrender's diffuse term is ``I (1 - F) c_diff / pi`` with
@@ -117,6 +122,77 @@ def _patch_pyrender_egl_delete() -> None:
 _patch_pyrender_for_numpy2()
 _patch_pyrender_egl_delete()
 _patch_pyrender_single_sample()
+
+#: geo6dpose's colour shader: pyrender's shading for the lights and materials drawn here.
+COLOUR_SHADER = Path(__file__).with_name("shaders") / "mesh.frag"
+_FRAMEBUFFER_FIELDS = ("_main_fb", "_main_cb", "_main_db", "_main_fb_ms", "_main_cb_ms", "_main_db_ms")
+_FRAMEBUFFER_SIZES = 4  # framebuffers kept per renderer (onboarding uses two sizes)
+
+
+class _ShaderCache(ShaderProgramCache):
+    """pyrender's shader cache, with :data:`COLOUR_SHADER` in place of pyrender's ``mesh.frag``."""
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        if fragment_shader == "mesh.frag":
+            fragment_shader = str(COLOUR_SHADER)  # an absolute path survives os.path.join
+        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+
+
+class _GLRenderer(pyrender.renderer.Renderer):
+    """pyrender's renderer with what makes hundreds of renders of one object cheap on llvmpipe.
+
+    Same pixels as pyrender's (``tests/test_render.py`` compares them), from:
+
+    * :data:`COLOUR_SHADER`: pyrender's shader evaluates its point- and spot-light loops and
+      every material branch per fragment; the specialised one is ~3x faster on llvmpipe.
+    * One framebuffer per image size (the last :data:`_FRAMEBUFFER_SIZES`): a template alternates
+      a 420 px geometry pass and an 840 px supersampled colour pass, and pyrender deletes and
+      re-creates its framebuffer at every change of size.
+    * ``colour_only``: the colour pass reads back only RGB; pyrender also reads and linearises
+      the depth buffer, which the geometry pass already gave.
+    """
+
+    def __init__(self, width: int, height: int):
+        super().__init__(width, height)
+        self._program_cache = _ShaderCache()
+        self._framebuffers: OrderedDict[tuple, tuple] = OrderedDict()
+        self.colour_only = False
+
+    def _configure_main_framebuffer(self):
+        dims = (self.viewport_width, self.viewport_height)
+        if self._main_fb is not None and self._main_fb_dims != dims:
+            self._framebuffers[self._main_fb_dims] = tuple(getattr(self, f) for f in _FRAMEBUFFER_FIELDS)
+            cached = self._framebuffers.pop(dims, None)
+            for f, v in zip(_FRAMEBUFFER_FIELDS, cached or (None,) * len(_FRAMEBUFFER_FIELDS)):
+                setattr(self, f, v)
+            self._main_fb_dims = dims if cached else (None, None)
+            while len(self._framebuffers) >= _FRAMEBUFFER_SIZES:
+                self._delete_cached(self._framebuffers.popitem(last=False)[1])
+        super()._configure_main_framebuffer()
+
+    def _delete_cached(self, fields: tuple) -> None:
+        current = tuple(getattr(self, f) for f in _FRAMEBUFFER_FIELDS), self._main_fb_dims
+        for f, v in zip(_FRAMEBUFFER_FIELDS, fields):
+            setattr(self, f, v)
+        self._delete_main_framebuffer()
+        for f, v in zip(_FRAMEBUFFER_FIELDS, current[0]):
+            setattr(self, f, v)
+        self._main_fb_dims = current[1]
+
+    def _read_main_framebuffer(self, scene, flags):
+        if not self.colour_only or flags & (pyrender.RenderFlags.SEG | pyrender.RenderFlags.DEPTH_ONLY):
+            return super()._read_main_framebuffer(scene, flags)
+        # the "multisample" buffer has 0 samples (_patch_pyrender_single_sample): read it directly
+        width, height = self._main_fb_dims
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+        buf = GL.glReadPixels(0, 0, width, height, GL.GL_RGB, GL.GL_UNSIGNED_BYTE)
+        return np.flip(np.frombuffer(buf, np.uint8).reshape(height, width, 3), axis=0), None
+
+    def delete(self):
+        for fields in self._framebuffers.values():
+            self._delete_cached(fields)
+        self._framebuffers.clear()
+        super().delete()
 
 
 @dataclass
@@ -214,10 +290,13 @@ class Renderer:
         znear, zfar: clipping planes in mm (surfaces outside [znear, zfar] are not drawn).
         convention: ``"opencv"`` (pixel centres at integer ``K``-coordinates) or ``"bop_toolkit"``
             (centres at ``K``-coordinates + 0.5, as BOP's own renders); see the module docstring.
+        stock_pyrender: draw with pyrender's own renderer and shader instead of
+            :class:`_GLRenderer` (same pixels, slower): the reference that the tests and
+            ``make bench`` compare against.
     """
 
     def __init__(self, width: int, height: int, *, znear: float = 10.0, zfar: float = 10000.0,
-                 convention: str = "bop_toolkit"):
+                 convention: str = "bop_toolkit", stock_pyrender: bool = False):
         if width <= 0 or height <= 0:
             raise ConfigError(f"Renderer: invalid image size {width}x{height}")
         if not 0 < znear < zfar:
@@ -229,6 +308,8 @@ class Renderer:
         self.width, self.height = int(width), int(height)
         self.znear, self.zfar = float(znear), float(zfar)
         self._gl = pyrender.OffscreenRenderer(self.width, self.height)
+        if not stock_pyrender:
+            self._gl._renderer = _GLRenderer(self.width, self.height)  # its context is current
         self._meshes: OrderedDict[int, tuple[Mesh, pyrender.Mesh]] = OrderedDict()
 
     def __enter__(self) -> "Renderer":
@@ -341,7 +422,14 @@ class Renderer:
             if light_intensity > 0:
                 light = pyrender.DirectionalLight(color=np.ones(3), intensity=light_intensity)
                 scene.add(light, pose=_GL_FROM_CV)  # at the camera, shining along +z (OpenCV)
-            rgb, _ = self._draw(scene, W * s, H * s, pyrender.RenderFlags.SKIP_CULL_FACES)
+            gl = self._gl._renderer
+            if isinstance(gl, _GLRenderer):
+                gl.colour_only = True
+            try:
+                rgb, _ = self._draw(scene, W * s, H * s, pyrender.RenderFlags.SKIP_CULL_FACES)
+            finally:
+                if isinstance(gl, _GLRenderer):
+                    gl.colour_only = False
             if s > 1:
                 # INTER_AREA at an integer factor is the exact s x s block mean (rounded)
                 rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)

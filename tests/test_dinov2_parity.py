@@ -285,3 +285,31 @@ def test_bf16_swiglu_block_stays_close_to_official():
     _, ours, x, ref = _tiny_swiglu_pair()
     with torch.inference_mode():
         assert _cos(Bf16ViT(ours, 2).patch_features(x, True), ref).min() > BF16_MIN_COS
+
+
+def test_bf16_onednn_and_plain_linears_agree(image, tmp_path, monkeypatch):
+    """The oneDNN path (pre-packed weights, GELU fused into the first MLP matmul) and the plain
+    ``F.linear`` + ``F.gelu`` path (CUDA, builds without oneDNN) both stay close to the official
+    fp32 features, and to each other."""
+    from geo6dpose.features import vit
+
+    model = _official(vits.vit_small, seed=3)
+    ckpt = tmp_path / "dinov2_vits14_pretrain.pth"
+    torch.save(model.state_dict(), ckpt)
+    ref = _official_references(model, image)[(9, False)]
+    cfg = BackboneConfig(name="dinov2_vits14", weights=str(ckpt), layer=9)
+    out = {}
+    for onednn in (True, False):
+        if not onednn:
+            monkeypatch.setattr(vit, "onednn_bf16_linear_available", lambda: False)
+        elif not vit.onednn_bf16_linear_available():
+            continue  # a torch build without oneDNN bf16: only the plain path exists
+        ours = DinoViT(BACKBONES["dinov2_vits14"].vit_arch())
+        ours.load_state_dict(model.state_dict())
+        assert all((lin.packed is not None) == onednn for blk in vit.Bf16ViT(ours, 9).blocks
+                   for lin in (blk.qkv, blk.proj, blk.ffn_in, blk.ffn_out))
+        out[onednn] = load_backbone(cfg).extract(image, dtype=torch.bfloat16)
+        assert _cos(out[onednn], ref).min() > BF16_MIN_COS
+    if len(out) == 2:
+        assert _cos(out[True], out[False]).min() > 0.9999
+        assert not torch.equal(out[True], out[False])  # two different kernels really ran

@@ -302,3 +302,57 @@ def test_renderer_moves_between_threads_after_release():
         assert not errors, errors
         assert np.array_equal(out["rgb"], here.rgb) and here.mask(0).sum() > 1000
         assert np.array_equal(r.render([ball], pose(), K, supersample=2).rgb, here.rgb)
+
+
+# ---------------------------------------------------------------------------- against stock pyrender
+
+def _scenes(shared_data):
+    """(name, meshes, poses, K, width, height, render kwargs): vertex colours, texture, grey,
+    two meshes occluding each other, ambient only, coloured background, 1x and 3x."""
+    lmo = load_ply(shared_data / "bop" / "lmo" / "models" / "obj_000005.ply")
+    hope = load_ply(shared_data / "models_textured" / "hope_obj2" / "hope_000002.ply")
+    ball = sphere(60.0)
+    grey = Mesh(ball.vertices, ball.faces)
+    R = Rotation.from_euler("xyz", [100, 20, 30], degrees=True).as_matrix()
+    K4 = np.array([[560.0, 0, 209.5], [0, 560.0, 209.5], [0, 0, 1]])
+    return [
+        ("vertex colours 2x", [lmo], [pose(R, (0, 0, 600))], K4, 420, 420, {"supersample": 2}),
+        ("texture 2x", [hope], [pose(R, (0, 0, 500))], K4, 420, 420, {"supersample": 2}),
+        ("grey, two meshes, 1x", [grey, ball], [pose(t=(20, 0, 500)), pose(t=(-40, 10, 560))], K, W, H, {}),
+        ("ambient only, background 3x", [lmo], [pose(R.T, (10, -5, 700))], K, W, H,
+         {"supersample": 3, "ambient": 1.0, "light_intensity": 0.0, "bg_color": (30, 60, 90)}),
+    ]
+
+
+def test_colour_shader_gives_pyrenders_pixels(shared_data):
+    """geo6dpose's colour shader, framebuffer cache and colour-only read-back change no pixel of
+    any output against pyrender's own renderer."""
+    scenes = _scenes(shared_data)
+    with Renderer(W, H) as ours, Renderer(W, H, stock_pyrender=True) as stock:
+        for name, meshes, T, K_, w, h, kw in scenes:
+            a = ours.render(meshes, T, K_, width=w, height=h, **kw)
+            b = stock.render(meshes, T, K_, width=w, height=h, **kw)
+            assert (a.depth > 0).sum() > 500, name
+            assert not isinstance(stock._gl._renderer, type(ours._gl._renderer))
+            for field in ("rgb", "depth", "instance", "xyz"):
+                np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{name}: {field}")
+
+
+def test_framebuffer_cache_across_many_sizes(shared_data):
+    """Renders cycling through more sizes than the framebuffer cache keeps equal fresh renders."""
+    ball = sphere(60.0)
+    sizes = [(W, H), (2 * W, 2 * H), (W + 8, H), (W, H + 16), (3 * W, 3 * H), (W, H)]
+    with Renderer(W, H) as r:
+        first = {}
+        for rep in range(2):
+            for w, h in sizes:
+                Kx = K.copy()
+                Kx[:2] *= [[w / W], [h / H]]
+                res = r.render([ball], pose(), Kx, width=w, height=h, supersample=2)
+                if rep == 0:
+                    with Renderer(w, h) as fresh:
+                        first[(w, h)] = fresh.render([ball], pose(), Kx, supersample=2)
+                ref = first[(w, h)]
+                np.testing.assert_array_equal(res.rgb, ref.rgb)
+                np.testing.assert_array_equal(res.depth, ref.depth)
+        assert len(r._gl._renderer._framebuffers) < 4

@@ -43,6 +43,7 @@ import torch
 
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, torch_dtype
 from geo6dpose.errors import ConfigError
+from geo6dpose.runtime import retain_freed_memory
 from geo6dpose.io import atomic_write, write_json
 
 SCENE, IMAGE = 2, 3  # the LM-O image with RGB-D
@@ -577,7 +578,10 @@ def per_template_features(bb, timer, machine) -> dict:
     for _ in range(4):  # the two bf16 variants interleaved, so load from other processes hits both alike
         for name in ("bfloat16", "bfloat16_autocast"):
             best[name] = min(best.get(name, math.inf), timer.best(runs[name][0], 1, warmup=0))
-    out = {}
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    runs["bfloat16"][0]()
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / 8
+    out = {"bfloat16_page_faults_per_template": faults, "freed_memory_retained": retain_freed_memory()}
     for name, (_, dt) in runs.items():
         t = best[name] / 8
         floor = flops / (machine["matmul"][dt]["peak_gflops"] * 1e9)
@@ -623,11 +627,13 @@ def bench_onboarding(ds, device, timer, machine, quick: bool, keep: Path, log) -
 
         K_R = template_camera(camera, 420)
         T = template_poses(mesh, diameter, K_R, onb.alpha_deg, onb.delta_deg, onb.object_px)[0]
-        r = lambda **kw: renderer.render([mesh], T[None], K_R.K, width=420, height=420, **kw)
+        r = lambda rend=renderer, **kw: rend.render([mesh], T[None], K_R.K, width=420, height=420, **kw)
         reps = 2 if quick else 10
-        out["render_profile_s"] = {"geometry_only": timer.best(lambda: r(depth_only=True), reps),
-                                   "colour_1x": timer.best(lambda: r(supersample=1), reps),
-                                   "colour_2x": timer.best(lambda: r(supersample=2), reps)}
+        with Renderer(420, 420, stock_pyrender=True) as stock:  # the same pixels, pyrender's own shader
+            out["render_profile_s"] = {"geometry_only": timer.best(lambda: r(depth_only=True), reps),
+                                       "colour_1x": timer.best(lambda: r(supersample=1), reps),
+                                       "colour_2x": timer.best(lambda: r(supersample=2), reps),
+                                       "colour_2x_stock_pyrender": timer.best(lambda: r(stock, supersample=2), reps)}
     return out, vit_dir
 
 
@@ -739,10 +745,15 @@ def markdown(res: dict) -> str:
                   + ", ".join(f"{k} {v['seconds'] * 1e3:.0f} ms (floor {v['floor_seconds'] * 1e3:.0f} ms, "
                               f"{v['ratio']:.1f}x)" for k, v in vf.items() if isinstance(v, dict))
                   + ". Floor = FLOPs / matmul peak; attention's softmax (88 M exponentials per template "
-                  "at layer 9) is not in it."]
+                  "at layer 9) is not in it."
+                  + (f" Page faults per bf16 template: {vf['bfloat16_page_faults_per_template']:.0f} (glibc keeps "
+                     f"freed memory, geo6dpose.runtime: {'yes' if vf['freed_memory_retained'] else 'no'})."
+                     if "bfloat16_page_faults_per_template" in vf else "")]
         rp = onb["render_profile_s"]
         L += ["", "Render of one 420 px template: geometry pass " + _fmt(rp["geometry_only"]) + " ms, with colour 1x "
-              + _fmt(rp["colour_1x"]) + " ms, 2x supersampled " + _fmt(rp["colour_2x"]) + " ms.", ""]
+              + _fmt(rp["colour_1x"]) + " ms, 2x supersampled " + _fmt(rp["colour_2x"]) + " ms"
+              + (f" (pyrender's own renderer and shader, same pixels: {_fmt(rp['colour_2x_stock_pyrender'])} ms)"
+                 if "colour_2x_stock_pyrender" in rp else "") + ".", ""]
     mem = res["memory"]
     L += ["## Memory", "", f"Peak RSS {mem['peak_rss_mib']:.0f} MiB. Template storage per object (on disk): "
           + ", ".join(f"{k} {v:.1f} MiB" for k, v in mem.get("template_storage_mib", {}).items()) + ".", "",
@@ -765,6 +776,7 @@ def bench_command(out: Path, device: str = "cpu", quick: bool = False, log=print
 
     out = Path(out)
     t0 = time.perf_counter()
+    retain_freed_memory()  # as the command line does (geo6dpose.runtime): the bench times what users run
     torch.manual_seed(0)
     timer = Timer(dev)
     res = {"created": _dt.datetime.now().isoformat(timespec="seconds"), "device": str(dev), "quick": quick,

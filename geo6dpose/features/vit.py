@@ -230,6 +230,37 @@ class DinoViT(nn.Module):
 
 
 
+def onednn_bf16_linear_available() -> bool:
+    """Whether oneDNN's fused bf16 linear (``torch.ops.mkldnn._linear_pointwise``) runs here."""
+    try:
+        return (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+                and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()))
+    except (AttributeError, RuntimeError):  # a build without the mkldnn ops
+        return False
+
+
+class _Bf16Linear:
+    """``x @ W.T + b`` in bf16 with fp32 accumulation, optionally followed by exact (erf) GELU.
+
+    On the CPU with oneDNN the weight is pre-packed once into oneDNN's blocked layout (AMX/AVX-512
+    kernels otherwise re-pack it on every call) and GELU runs in the matmul's epilogue, on the
+    fp32 accumulator, instead of as a separate pass over the bf16 output: 2 threads, 2 crops of
+    420 px, ViT-B to layer 9: ~6 % faster (``make bench``). Elsewhere (CUDA, builds without
+    oneDNN) it is ``F.linear`` then ``F.gelu``, autocast's order.
+    """
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, onednn: bool):
+        self.weight, self.bias = weight, bias
+        self.packed = torch.ops.mkldnn._reorder_linear_weight(weight, None) if onednn else None
+
+    def __call__(self, x: torch.Tensor, gelu: bool = False) -> torch.Tensor:
+        if self.packed is not None:
+            return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "gelu" if gelu else "none",
+                                                      [], "none" if gelu else "")
+        y = F.linear(x, self.weight, self.bias)
+        return F.gelu(y) if gelu else y
+
+
 @dataclass(frozen=True)
 class _Bf16Block:
     """One block's weights for :class:`Bf16ViT`: matmul weights in bf16, LayerNorm affines in fp32.
@@ -239,11 +270,11 @@ class _Bf16Block:
     """
 
     norm1: tuple[torch.Tensor, torch.Tensor]
-    qkv: tuple[torch.Tensor, torch.Tensor]
-    proj: tuple[torch.Tensor, torch.Tensor]
+    qkv: _Bf16Linear
+    proj: _Bf16Linear
     norm2: tuple[torch.Tensor, torch.Tensor]
-    ffn_in: tuple[torch.Tensor, torch.Tensor]
-    ffn_out: tuple[torch.Tensor, torch.Tensor]
+    ffn_in: _Bf16Linear
+    ffn_out: _Bf16Linear
 
 
 class Bf16ViT:
@@ -252,7 +283,9 @@ class Bf16ViT:
     Numerics are those of bf16 autocast where it matters: every matmul (patch embedding, qkv,
     projections, MLP) takes bf16 operands with fp32 accumulation, attention runs on bf16 q, k, v
     (``scaled_dot_product_attention``; its CPU kernel accumulates in fp32), LayerNorm in fp32,
-    GELU/SwiGLU in bf16 (as autocast leaves them). Unlike autocast, the residual stream stays fp32
+    SwiGLU in bf16 (as autocast leaves it), GELU in bf16 or -- on the CPU with oneDNN, fused into
+    the first MLP matmul (:class:`_Bf16Linear`) -- on its fp32 accumulator, one rounding fewer.
+    Unlike autocast, the residual stream stays fp32
     from the start (autocast keeps the embedding in bf16 until the first layer scale promotes it),
     weights are cast once instead of on every call, and q, k, v are made contiguous before
     attention (2 threads, 2 crops: ~1.7x faster than the kernel on the strided view, copy included).
@@ -265,16 +298,18 @@ class Bf16ViT:
             raise ValueError(f"layer {layer} outside 1..{net.arch.depth}")
         bf = torch.bfloat16
         self.arch, self.layer = net.arch, layer
+        onednn = net.pos_embed.device.type == "cpu" and onednn_bf16_linear_available()
         with torch.no_grad():
             f32 = lambda m: (m.weight.detach().float().clone(), m.bias.detach().float().clone())
             b16 = lambda m, g=None: (m.weight.detach().to(bf).clone() if g is None else (m.weight * g[:, None]).to(bf),
                                      m.bias.detach().to(bf).clone() if g is None else (m.bias * g).to(bf))
+            lin = lambda m, g=None: _Bf16Linear(*b16(m, g), onednn)
             self.blocks = []
             for blk in net.blocks[:layer]:
                 g1, g2 = blk.ls1.gamma.detach().float(), blk.ls2.gamma.detach().float()
                 ffn_in, ffn_out = (blk.mlp.w12, blk.mlp.w3) if self.arch.ffn == "swiglu" else (blk.mlp.fc1, blk.mlp.fc2)
-                self.blocks.append(_Bf16Block(f32(blk.norm1), b16(blk.attn.qkv), b16(blk.attn.proj, g1),
-                                              f32(blk.norm2), b16(ffn_in), b16(ffn_out, g2)))
+                self.blocks.append(_Bf16Block(f32(blk.norm1), lin(blk.attn.qkv), lin(blk.attn.proj, g1),
+                                              f32(blk.norm2), lin(ffn_in), lin(ffn_out, g2)))
             self.patch = b16(net.patch_embed.proj)
             self.cls_token = net.cls_token.detach().float().clone()
             self.pos_embed = net.pos_embed.detach().float().clone()
@@ -304,16 +339,16 @@ class Bf16ViT:
         n, heads = t.shape[1], a.heads
         for blk in self.blocks:
             y = F.layer_norm(t, (d,), *blk.norm1, eps=1e-6).to(bf)
-            qkv = F.linear(y, *blk.qkv).view(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4).contiguous()
+            qkv = blk.qkv(y).view(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4).contiguous()
             y = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(b, n, d)
-            t.add_(F.linear(y, *blk.proj))
-            y = F.linear(F.layer_norm(t, (d,), *blk.norm2, eps=1e-6).to(bf), *blk.ffn_in)
+            t.add_(blk.proj(y))
+            y = F.layer_norm(t, (d,), *blk.norm2, eps=1e-6).to(bf)
             if a.ffn == "swiglu":
-                y1, y2 = y.chunk(2, dim=-1)
+                y1, y2 = blk.ffn_in(y).chunk(2, dim=-1)
                 y = F.silu(y1) * y2
             else:
-                y = F.gelu(y)
-            t.add_(F.linear(y, *blk.ffn_out))
+                y = blk.ffn_in(y, gelu=True)
+            t.add_(blk.ffn_out(y))
         if final_norm:
             t = F.layer_norm(t, (d,), *self.norm, eps=1e-6)
         return t[:, 1 + a.registers:]
