@@ -82,8 +82,15 @@ def read_image(path: str | Path, flags: int | None = None):
         raise DataError(path, f"cannot read file: {e.strerror or e}") from None
     if data.startswith(_PNG_SIGNATURE) and data.rfind(_PNG_END) < 0:  # rfind: tools may append bytes after it
         raise DataError(path, f"truncated PNG ({len(data)} bytes, no IEND chunk at the end)")
-    im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags) \
-        if data else None
+    im = None
+    if data:
+        log = cv2.utils.logging
+        level = log.getLogLevel()
+        log.setLogLevel(log.LOG_LEVEL_SILENT)  # OpenCV's own warnings about the file: ours below names it
+        try:
+            im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+        finally:
+            log.setLogLevel(level)
     if im is None:
         raise DataError(path, "not a readable image (truncated, corrupt or not an image file)")
     return im

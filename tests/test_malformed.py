@@ -226,6 +226,61 @@ def test_cli_subprocess_prints_one_line_and_exits_2(tiny):
         assert all(n in line for n in needles), line
 
 
+# ---- models --------------------------------------------------------------------------------------
+
+def _ascii_ply(path: Path, vertices, faces, extra_header: str = "") -> None:
+    lines = ["ply", "format ascii 1.0", extra_header.strip(), f"element vertex {len(vertices)}",
+             "property float x", "property float y", "property float z", f"element face {len(faces)}",
+             "property list uchar int vertex_indices", "end_header"]
+    lines += [" ".join(map(str, v)) for v in vertices] + [" ".join(map(str, [len(f), *f])) for f in faces]
+    path.write_text("\n".join(x for x in lines if x) + "\n")
+
+
+TRIANGLE = [[0, 0, 0], [10, 0, 0], [0, 10, 0]]
+
+
+@pytest.mark.parametrize("case, needles", [
+    ("garbage", ["cannot read mesh"]),
+    ("face out of range", ["faces", "3 vertices"]),
+    ("nan vertex", ["NaN or infinite"]),
+    ("no faces", ["no vertices or no faces"]),
+    ("broken texture png", ["tex.png", "not a readable image"]),
+    ("missing texture png", ["tex.png", "file not found"]),
+])
+def test_broken_model_is_a_one_line_error(tmp_path, case, needles):
+    from geo6dpose.mesh import load_ply
+
+    ply = tmp_path / "obj_000001.ply"
+    if case == "garbage":
+        ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\n\x00\x01 nonsense\n")
+    elif case == "face out of range":
+        _ascii_ply(ply, TRIANGLE, [[0, 1, 7]])
+    elif case == "nan vertex":
+        _ascii_ply(ply, [[0, 0, 0], ["nan", 0, 0], [0, 10, 0]], [[0, 1, 2]])
+    elif case == "no faces":
+        _ascii_ply(ply, TRIANGLE, [])
+    else:  # as BOP writes textured models (trimesh would log the failure and use a 2x2 default image)
+        lines = ["ply", "format ascii 1.0", "comment TextureFile tex.png", "element vertex 3", "property float x",
+                 "property float y", "property float z", "property float texture_u", "property float texture_v",
+                 "element face 1", "property list uchar int vertex_indices", "end_header",
+                 "0 0 0 0 0", "10 0 0 1 0", "0 10 0 0 1", "3 0 1 2"]
+        ply.write_text("\n".join(lines) + "\n")
+        if case == "broken texture png":
+            (tmp_path / "tex.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"0" * 16 + b"IEND\xaeB`\x82")
+    with pytest.raises(DataError) as info:
+        load_ply(ply)
+    msg = str(info.value)
+    assert len(msg.splitlines()) == 1 and str(tmp_path) in msg, msg
+    for n in needles:
+        assert n in msg, f"{n!r} not in {msg!r}"
+    # nothing else on stderr (trimesh logs failed texture loads, OpenCV warns about broken PNGs);
+    # a fresh interpreter, because pytest's logging capture would swallow trimesh's log records
+    probe = ("import sys\nfrom geo6dpose.errors import DataError\nfrom geo6dpose.mesh import load_ply\n"
+             "try:\n    load_ply(sys.argv[1])\nexcept DataError as e:\n    print(e)\n")
+    p = subprocess.run([sys.executable, "-c", probe, str(ply)], capture_output=True, text=True, timeout=120)
+    assert p.stdout.strip() == msg and not p.stderr.strip(), p.stderr
+
+
 # ---- images --------------------------------------------------------------------------------------
 
 
