@@ -40,6 +40,8 @@ def test_onboard_estimate_evaluate(synth, tmp_path):
     info = json.loads((tmp_path / "out" / "geo6dtest_synth-test.csv.info.json").read_text())
     assert info["n_estimates"] > 0 and set(info["mean_stage_s"]) >= {"backbone", "matching", "ransac", "wae"}
     assert info["backbone_weights"].startswith("weight-free")
+    assert info["n_depth_pixels_set_to_0"] == 0  # synthetic depth PNGs: nothing to clean
+    assert info["images"][0]["depth_pixels_set_to_0"] == {"non_finite": 0, "negative": 0, "beyond_100_m": 0}
     det = next((synth / "synth" / "detections").glob("*.json"))
     csv2 = tmp_path / "out" / "geo6dcnos_synth-test.csv"
     run_cli("estimate", "--dataset-root", synth, "--dataset", "synth", "--detections", det, "--protocol", "cnos-conf",

@@ -275,6 +275,19 @@ def test_unknown_object_is_a_config_error_naming_the_instance(scene):
         scene["est"].estimate_image(scene["rgb"], scene["depth"], K0, [InstanceInput(OBJ, scene["mask"], np.nan)])
 
 
+def test_image_result_counts_the_depth_pixels_set_to_0(scene):
+    """What input cleaning did is reported with the poses (and, by the runner, in the side file)."""
+    d = scene["depth"].astype(np.float64)  # a copy
+    flat = d.reshape(-1)
+    flat[:7], flat[7:12], flat[12:15] = np.nan, -3.0, 2e5  # 2e5 mm = 200 m > 100 m
+    flat[15:17] = np.inf
+    res = scene["est"].estimate_image(scene["rgb"], d, K0, [InstanceInput(OBJ, scene["mask"])])
+    r = res.depth_report
+    assert (r.non_finite, r.negative, r.beyond_max, r.invalidated) == (9, 5, 3, 17)
+    clean = scene["est"].estimate_image(scene["rgb"], scene["depth"], K0, [InstanceInput(OBJ, scene["mask"])])
+    assert clean.depth_report.invalidated == 0
+
+
 # ---- random inputs (hypothesis) ----------------------------------------------------------------
 
 BAD_DEPTH = [np.nan, np.inf, -np.inf, -5.0, 0.0, 1e9, 1e-30]

@@ -28,7 +28,7 @@ from geo6dpose.config import InferenceConfig, torch_dtype
 from geo6dpose.features.patches import foreground_patches, patch_centres
 from geo6dpose.geometry import make_transform
 from geo6dpose.inference import crop as cropping
-from geo6dpose.inference.inputs import prepare_inputs
+from geo6dpose.inference.inputs import DepthReport, prepare_inputs
 from geo6dpose.inference.matching import match_layout, pack_flat, template_scores, top_k_templates
 from geo6dpose.inference.ransac import ransac_kabsch
 from geo6dpose.inference.refine import IcpParams, RefineResult, check_refiner, load_open3d, refine_pose
@@ -82,9 +82,13 @@ def fallback_kind(reason: str) -> str:
 
 @dataclass
 class ImageResult:
+    """The poses of one image, its time (s) in all and per stage, and what input cleaning did:
+    ``depth_report`` counts the depth pixels set to 0 (NaN/inf, negative, beyond 100 m)."""
+
     poses: list[PoseResult]
     time_s: float
     stage_s: dict = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+    depth_report: DepthReport = field(default_factory=DepthReport)
 
 
 @dataclass
@@ -191,7 +195,7 @@ class Geo6DPoseEstimator:
                 continue
             poses.append(self._estimate_instance(inst, cam, feats[b], depth, K, clock))
             b += 1
-        return ImageResult(poses, time.perf_counter() - t_start, clock.t)
+        return ImageResult(poses, time.perf_counter() - t_start, clock.t, canon.depth_report)
 
     def _estimate_instance(self, inst: InstanceInput, cam, feat: torch.Tensor, depth, K, clock) -> PoseResult:
         cfg, g, P = self.cfg, self.backbone.grid, self.backbone.patch_size

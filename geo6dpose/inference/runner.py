@@ -89,6 +89,7 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
     from geo6dpose.bop.results import PoseEstimate, write_results_csv
 
     rows, images, fallbacks, refined = [], [], Counter(), Counter()
+    depth_cleaned = 0  # depth pixels the input check set to 0 (NaN/inf, negative, beyond 100 m)
     stage_total = dict.fromkeys(STAGES, 0.0)
     keys = sorted(priors)
     for scene_id, im_id in tqdm(keys, desc=f"estimate {dataset.name}", unit="img", disable=not progress):
@@ -113,7 +114,11 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
                 refined[p.refinement.status] += 1
         for s in STAGES:
             stage_total[s] += res.stage_s[s]
+        dr = res.depth_report
+        depth_cleaned += dr.invalidated
         images.append({"scene_id": scene_id, "im_id": im_id, "time_s": res.time_s, "stages_s": res.stage_s,
+                       "depth_pixels_set_to_0": {"non_finite": dr.non_finite, "negative": dr.negative,
+                                                 "beyond_100_m": dr.beyond_max},
                        "instances": per})
     write_results_csv(out_csv, rows)
     n = max(len(images), 1)
@@ -123,6 +128,7 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
         "mean_time_per_image_s": float(np.mean([i["time_s"] for i in images])) if images else None,
         "mean_stage_s": {s: v / n for s, v in stage_total.items()},
         "fallbacks": dict(fallbacks), "n_fallbacks": int(sum(fallbacks.values())),
+        "n_depth_pixels_set_to_0": int(depth_cleaned),
         "refine_outcomes": dict(refined),  # applied / rejected / skipped counts (empty when refine is off)
         "inference_config": to_dict(estimator.cfg), "backbone": estimator.backbone.name,
         "backbone_weights": estimator.backbone.weights_label,
