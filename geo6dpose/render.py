@@ -20,10 +20,10 @@ Passes:
 * colour (skipped with ``depth_only``): pyrender's shading (Lambertian-like PBR material, metallic
   0, roughness 1, gamma 2.2 output), an ambient term plus one directional light shining along the
   optical axis from the camera, evaluated by geo6dpose's specialised copy of its formulas
-  (``shaders/mesh.frag``, same pixels, ~3x faster on llvmpipe; see :class:`_GLRenderer`). With ``supersample = s`` it is drawn at ``s x`` resolution with
-  ``K`` scaled the way :meth:`CameraIntrinsics.scaled` does (``u' = (u + 0.5) s - 0.5``), so the
-  ``s x s`` block of sub-pixels of pixel ``u`` is centred on ``u``; blocks are averaged (area
-  downsampling).
+  (``shaders/mesh.frag``, same pixels, ~3x faster on llvmpipe; see :class:`_GLRenderer`). With
+  ``supersample = s`` it is drawn at ``s x`` resolution with ``K`` scaled the way
+  :meth:`CameraIntrinsics.scaled` does (``u' = (u + 0.5) s - 0.5``), so the ``s x s`` block of
+  sub-pixels of pixel ``u`` is centred on ``u``; blocks are averaged (area downsampling).
 * geometry: always at the output resolution with multisampling off (pyrender's segmentation mode),
   so depth, instance and XYZ are exact point samples at pixel centres -- never blends of two
   surfaces, never shifted by a multisample pattern -- and mutually consistent. Each mesh is drawn
