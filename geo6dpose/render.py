@@ -423,13 +423,11 @@ class Renderer:
                 light = pyrender.DirectionalLight(color=np.ones(3), intensity=light_intensity)
                 scene.add(light, pose=_GL_FROM_CV)  # at the camera, shining along +z (OpenCV)
             gl = self._gl._renderer
-            if isinstance(gl, _GLRenderer):
-                gl.colour_only = True
+            gl.colour_only = True  # _GLRenderer then reads back RGB only; pyrender's own ignores it
             try:
                 rgb, _ = self._draw(scene, W * s, H * s, pyrender.RenderFlags.SKIP_CULL_FACES)
             finally:
-                if isinstance(gl, _GLRenderer):
-                    gl.colour_only = False
+                gl.colour_only = False
             if s > 1:
                 # INTER_AREA at an integer factor is the exact s x s block mean (rounded)
                 rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)

@@ -43,8 +43,8 @@ import torch
 
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, torch_dtype
 from geo6dpose.errors import ConfigError
-from geo6dpose.runtime import retain_freed_memory
 from geo6dpose.io import atomic_write, write_json
+from geo6dpose.runtime import retain_freed_memory
 
 SCENE, IMAGE = 2, 3  # the LM-O image with RGB-D
 TOP_K = InferenceConfig().top_k
