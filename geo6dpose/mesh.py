@@ -71,21 +71,22 @@ def load_ply(path: str | Path) -> Mesh:
         # A PLY names its texture in a header comment ("comment TextureFile x.png", as BOP writes
         # it). The image is read here, not taken from trimesh: trimesh logs a failed image load
         # and substitutes a 2x2 default, which would render as a flat colour without a word.
-        name = _ply_texture_file(path) if path.suffix.lower() == ".ply" else None
+        is_ply = path.suffix.lower() == ".ply"
+        name = _ply_texture_file(path) if is_ply else None
         png = path.parent / name if name else path.with_suffix(".png")
         img = getattr(getattr(vis, "material", None), "image", None)
-        if path.suffix.lower() != ".ply" and img is not None:  # e.g. an OBJ's material: trimesh's reader
+        if not is_ply and img is not None:  # e.g. an OBJ's material: trimesh's reader
             try:
                 tex = np.asarray(img.convert("RGB"))
             except Exception as e:  # PIL decodes lazily: a broken texture fails here
                 raise DataError(path, f"cannot read its texture image ({_one_line(e)})") from None
-            uv = np.asarray(vis.uv, dtype=np.float64)
         elif name or png.is_file():
             import cv2
 
             from geo6dpose.io import read_image
 
             tex = cv2.cvtColor(read_image(png, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        if tex is not None:
             uv = np.asarray(vis.uv, dtype=np.float64)
         if uv is not None and (len(uv) != len(vertices) or not np.isfinite(uv).all()):
             raise DataError(path, f"texture coordinates: {len(uv)} for {len(vertices)} vertices, or not finite")

@@ -245,7 +245,7 @@ class _Bf16Linear:
     On the CPU with oneDNN the weight is pre-packed once into oneDNN's blocked layout (AMX/AVX-512
     kernels otherwise re-pack it on every call) and GELU runs in the matmul's epilogue, on the
     fp32 accumulator, instead of as a separate pass over the bf16 output: 2 threads, 2 crops of
-    420 px, ViT-B to layer 9: ~6 % faster (``make bench``). Elsewhere (CUDA, builds without
+    420 px, ViT-B to layer 9: ~6 % faster (interleaved A/B of the forward on this machine). Elsewhere (CUDA, builds without
     oneDNN) it is ``F.linear`` then ``F.gelu``, autocast's order.
     """
 
