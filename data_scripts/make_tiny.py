@@ -5,8 +5,8 @@
 Rule, per dataset (the same for all seven; LM-O with ``N = 1`` gives exactly the CI layout of
 ``shared/data/bop/lmo``):
 
-* ``models/`` copied byte for byte (CAD models and ``models_info.json``; ``models_eval`` is left
-  out -- for LM-O it equals ``models``);
+* every model folder BOP ships copied byte for byte (:data:`MODEL_DIRS` present in the source:
+  ``models/`` or T-LESS's ``models_cad/``, and ``models_eval/``, which the evaluator uses);
 * ``test_targets_bop19.json``, every target kept;
 * per test scene holding targets: ``scene_camera.json``, ``scene_gt.json``, ``scene_gt_info.json``
   restricted to the BOP'19 target images (so MSSD/MSPD can be scored on all of them);
@@ -32,6 +32,8 @@ from geo6dpose.io import read_json, require
 from data_scripts import registry
 
 SCENE_FILES = ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
+#: Model folders of BOP's ``<name>_models.zip`` (T-LESS: ``models_cad`` and ``models_reconst``).
+MODEL_DIRS = ("models", "models_cad", "models_reconst", "models_eval")
 
 
 def _dump(path: Path, obj) -> None:
@@ -53,15 +55,16 @@ def make_tiny_dataset(src_root: Path, out_root: Path, name: str, n_images: int =
     if not isinstance(targets, list) or not targets:
         raise DataError(targets_path, "expected a non-empty list of targets")
     images = target_images(targets, targets_path)
-    models = src / "models"
-    if not (models / "models_info.json").is_file():
-        raise DataError(models / "models_info.json", "file not found (is this a full BOP download?)")
+    model_dirs = [src / m for m in MODEL_DIRS if (src / m / "models_info.json").is_file()]
+    if not any(m.name != "models_eval" for m in model_dirs):
+        raise DataError(src / "models" / "models_info.json", "file not found (is this a full BOP download?)")
 
     out_root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}_tiny_", dir=out_root))
     try:
         tmp.chmod(0o755)  # mkdtemp makes it 0700; it becomes the dataset folder
-        shutil.copytree(models, tmp / "models")
+        for models in model_dirs:
+            shutil.copytree(models, tmp / models.name)
         _dump(tmp / "test_targets_bop19.json", targets)
         for scene in sorted({s for s, _ in images}):
             keep = {str(i) for s, i in images if s == scene}

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geo6dpose.errors import ConfigError
+from geo6dpose.paths import DEFAULT_DATASETS_ROOT, datasets_root, detections_path, detections_relpath  # noqa: F401 (re-exported)
 
 HF = "https://huggingface.co/datasets/bop-benchmark"
 BOP_SERVER = "https://bop.felk.cvut.cz/media/data/bop_datasets"
@@ -32,7 +33,6 @@ CNOS_HF = f"{HF}/bop_extra/resolve/main/default_detections/classic_bop23_model_b
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2"
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATASETS_ROOT = REPO_ROOT / "data" / "bop"
 DEFAULT_WEIGHTS_DIR = Path("~/.cache/geo6dpose/weights")
 
 NOT_PUBLISHED = "sha256 not published by BOP; recorded on first download"
@@ -222,14 +222,9 @@ def detection_file(name: str) -> RemoteFile:
         licence="BOP extra licence (bop-benchmark/bop_extra); detections by CNOS (MIT code)",
         what=f"CNOS-FastSAM default detections, BOP'23 unseen task, {ds.title} test",
         kind="file",
-        dest=f"detections/cnos-fastsam/cnos-fastsam_{ds.name}-test.json",
+        dest=detections_relpath(ds.name),
         approx_size=size,
     )
-
-
-def detections_path(root: str | Path, name: str) -> Path:
-    """Where ``fetch --detections`` stores the CNOS detections of dataset ``name``."""
-    return Path(root) / detection_file(name).dest
 
 
 # DINOv2: official checkpoints (Apache-2.0). Sizes are unknown here; the approximation is the
@@ -302,14 +297,6 @@ def weights_file(name: str) -> RemoteFile:
         return WEIGHTS[name]
     except KeyError:
         raise ConfigError(f"unknown backbone weights '{name}'; known: {' '.join(WEIGHTS)}") from None
-
-
-def datasets_root(root: str | Path | None = None) -> Path:
-    """``root`` if given, else ``$GEO6D_DATASETS``, else ``<repo>/data/bop``."""
-    if root is not None:
-        return Path(root).expanduser()
-    env = os.environ.get("GEO6D_DATASETS")
-    return Path(env).expanduser() if env else DEFAULT_DATASETS_ROOT
 
 
 def weights_dir() -> Path:

@@ -9,7 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-from data_scripts.registry import datasets_root
+from geo6dpose.paths import datasets_root
 from geo6dpose.errors import Geo6DError
 
 

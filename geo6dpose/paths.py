@@ -1,6 +1,8 @@
-"""Where shared caches live: one template cache for the demo, the book and ``make tables``.
+"""Where things live: the BOP datasets, their CNOS detections, the shared caches.
 
-``$GEO6D_CACHE`` or ``<repo>/.cache`` (git-ignored). Caches are keyed by config hashes, so
+Datasets: ``$GEO6D_DATASETS`` or ``<repo>/data/bop`` (where ``make data`` puts them); the CNOS
+detections of dataset ``name`` at ``<root>/detections/cnos-fastsam/cnos-fastsam_<name>-test.json``.
+Caches: ``$GEO6D_CACHE`` or ``<repo>/.cache`` (git-ignored). Caches are keyed by config hashes, so
 sharing them never mixes results of different configs.
 """
 from __future__ import annotations
@@ -9,6 +11,25 @@ import os
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+DEFAULT_DATASETS_ROOT = REPO / "data" / "bop"
+
+
+def datasets_root(root: str | Path | None = None) -> Path:
+    """``root`` if given, else ``$GEO6D_DATASETS``, else ``<repo>/data/bop``."""
+    if root is not None:
+        return Path(root).expanduser()
+    env = os.environ.get("GEO6D_DATASETS")
+    return Path(env).expanduser() if env else DEFAULT_DATASETS_ROOT
+
+
+def detections_relpath(name: str) -> str:
+    """Where ``make data`` stores the CNOS-FastSAM detections of dataset ``name``, relative to the datasets root."""
+    return f"detections/cnos-fastsam/cnos-fastsam_{name}-test.json"
+
+
+def detections_path(root: str | Path, name: str) -> Path:
+    """The CNOS detections file of dataset ``name`` under datasets root ``root``."""
+    return Path(root) / detections_relpath(name)
 
 
 def cache_dir() -> Path:

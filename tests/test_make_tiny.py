@@ -35,6 +35,7 @@ def _full_source(root: Path, name: str, split: str, colour: str) -> dict:
     (ds / "models" / "obj_000001.ply").write_bytes(b"ply\x00binary")
     (ds / "models_eval").mkdir()
     (ds / "models_eval" / "obj_000001.ply").write_bytes(b"eval")
+    (ds / "models_eval" / "models_info.json").write_text('{\n "1": {"diameter": 9.5}\n}')
     targets = [
         {"im_id": 7, "inst_count": 1, "obj_id": 1, "scene_id": 1},
         {"im_id": 2, "inst_count": 2, "obj_id": 1, "scene_id": 3},
@@ -65,7 +66,8 @@ def test_analogue_keeps_target_gt_and_first_n_images(tmp_path, name, split, colo
     files = sorted(tree(out))
     ext = ".tif" if colour == "gray" else ".png"
     # Target images sorted by (scene, image): (1, 5), (1, 7), (3, 2); the first two get pixels.
-    expected = ["models/models_info.json", "models/obj_000001.ply", "test_targets_bop19.json"]
+    expected = ["models/models_info.json", "models/obj_000001.ply", "models_eval/models_info.json",
+                "models_eval/obj_000001.ply", "test_targets_bop19.json"]
     expected += [f"{split}/000001/{colour}/000005{ext}", f"{split}/000001/{colour}/000007{ext}",
                  f"{split}/000001/depth/000005.png", f"{split}/000001/depth/000007.png"]
     expected += [f"{split}/{s:06d}/{f}" for s in (1, 3) for f in make_tiny.SCENE_FILES]

@@ -227,7 +227,7 @@ def data_sources(subset: str, results: Path) -> dict[str, DataSource]:
         out[SYNTHETIC] = DataSource(SYNTHETIC, synth_root, "synthetic procedural scenes (rendered here)", None, det,
                                     "simulated CNOS-format detections (noisy GT masks + false positives)")
     elif subset == "full":
-        from data_scripts.registry import datasets_root, detections_path
+        from geo6dpose.paths import datasets_root, detections_path
 
         root = datasets_root()
         for d in paper.DATASETS:

@@ -129,8 +129,8 @@ def _synthetic_detections(root: Path, name: str) -> Path | None:
 def discover_sources(datasets_root: Path | None = None, synth_roots: list[Path] | None = None,
                      include_shared: bool = True, generate_synthetic: bool = True, log=print) -> list[SweepSource]:
     """Every dataset of the sweep (see the module docstring); each real dataset folder once."""
-    from data_scripts.registry import datasets_root as default_root
-    from data_scripts.registry import detections_path
+    from geo6dpose.paths import datasets_root as default_root
+    from geo6dpose.paths import detections_path
     from geo6dpose.paths import shared_data_root
 
     out: list[SweepSource] = []

@@ -149,7 +149,7 @@ def estimate_command(a) -> dict:
     from geo6dpose.bop import protocols
     from geo6dpose.bop.dataset import BopDataset
     from geo6dpose.bop.results import parse_result_filename
-    from data_scripts.registry import datasets_root
+    from geo6dpose.paths import datasets_root
 
     parse_result_filename(Path(a.out).name)  # fail before the work, not after
     ds = BopDataset(datasets_root(a.dataset_root), a.dataset, a.split)
