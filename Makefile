@@ -4,22 +4,23 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
-# Debian packages: libusb for open3d (test oracle), EGL/Mesa for headless pyrender.
-APT_PACKAGES := libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglu1-mesa
+# Debian packages: libusb for open3d (test oracle), EGL/Mesa for headless pyrender, Chromium
+# (+ a text font) for the book's offline browser check (tests/test_book_offline.py).
+APT_PACKAGES := libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglu1-mesa chromium fonts-liberation
 DATASETS ?= lmo
 BACKBONE ?= dinov2_vitb14
 DEVICE ?= cpu
 GEO6D_SUBSET ?= tiny
 export GEO6D_SUBSET
 
-.PHONY: setup system-deps lock test test-fast demo data tiny weights tables book bench sweep clean help
+.PHONY: setup system-deps lock test test-fast demo data tiny weights tables book bench sweep mutation clean help
 
 help:
 	@echo "make setup   -- create $(VENV) from environment.lock (+ Debian packages when run as root)"
 	@echo "make test    -- the whole test suite (notebooks included)"
 	@echo "make demo    -- estimate poses on the real LM-O image (or a synthetic scene) and score them"
 	@echo "make data DATASETS='lmo tless ...' [DRY_RUN=1] | make tiny | make weights BACKBONE=name"
-	@echo "make tables  -- the experiment grid behind paper Tables 1-6 (GEO6D_SUBSET=tiny|full)"
+	@echo "make tables  -- the experiment grid behind paper Tables 1-6 on Ray (GEO6D_SUBSET=tiny|full) [DRY_RUN=1] [SERIAL=1] [RAY_ADDRESS=host:port] [DEVICE=cuda]"
 	@echo "make book    -- build the HTML book offline (executes every notebook)"
 	@echo "make bench   -- per-stage timings next to their compute floor (DEVICE=cpu|cuda)"
 	@echo "make sweep   -- estimator over every image present, all protocols; results/sweep/sweep.{json,md}"
@@ -65,7 +66,8 @@ weights:
 	$(PY) -m data_scripts.fetch --weights $(BACKBONE) $(if $(DRY_RUN),--dry-run,)
 
 tables:
-	$(PY) -m geo6dpose tables --out results
+	$(PY) -m geo6dpose tables --out results $(if $(DRY_RUN),--dry-run,) $(if $(SERIAL),--serial,) \
+		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS),) $(if $(filter-out cpu,$(DEVICE)),--device $(DEVICE),)
 
 book:
 	$(PY) -m geo6dpose.experiments.book_build
@@ -75,6 +77,11 @@ bench:
 
 sweep:
 	$(PY) -m geo6dpose sweep --device $(DEVICE) --out results/sweep
+
+# mutation testing of the core kernels (mutmut; not part of `make test`): mutation/report.md.
+# MUTATION_FILES="geo6dpose/inference/wae.py ..." limits it to some files of mutation/targets.toml.
+mutation:
+	$(PY) mutation/run.py $(if $(MUTATION_FILES),--files $(MUTATION_FILES),)
 
 clean:
 	rm -rf book/_build demo_out .pytest_cache

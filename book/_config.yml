@@ -19,10 +19,26 @@ parse:
 bibtex_bibfiles:
   - references.bib
 
+# Offline reading (book/_build/html opened from a USB stick, no network): every script and style
+# a page loads is inside the build folder (tests/test_book_offline.py checks it, in a browser too).
 sphinx:
-  extra_extensions:
-    - sphinxcontrib.bibtex
   config:
+    # Jupyter Book's default extensions, less sphinx_thebe (its inline script points at thebe on
+    # unpkg.com; launch_buttons.thebe is off anyway), plus bibtex and the bundled MathJax.
+    extensions:
+      - sphinx_togglebutton
+      - sphinx_copybutton
+      - myst_nb
+      - jupyter_book
+      - sphinx_comments
+      - sphinx_external_toc
+      - sphinx.ext.intersphinx
+      - sphinx_design
+      - sphinx_book_theme
+      - sphinxcontrib.bibtex
+      - sphinx.ext.mathjax
+      - sphinx-mathjax-offline        # MathJax 3.2.2 copied to _static/mathjax; sets mathjax_path itself
+    nb_ipywidgets_js: {}              # no require.js / widget manager from CDNs (progress-bar widgets stay blank)
     bibtex_reference_style: author_year
     bibtex_default_style: plain
     numfig: true

@@ -11,6 +11,9 @@ parts:
       - file: notebooks/02_templates
       - file: notebooks/03_mutual_filtering
       - file: notebooks/04_pose_hypotheses_wae
+  - caption: Evaluation (paper Sec. 4.1)
+    chapters:
+      - file: notebooks/04b_metrics
   - caption: Experiments (paper Sec. 4)
     chapters:
       - file: notebooks/05_table1_main_results
@@ -24,6 +27,8 @@ parts:
   - caption: Beyond the paper
     chapters:
       - file: notebooks/13_refinement
+      - file: notebooks/14_your_own_object
   - caption: Back matter
     chapters:
+      - file: notebooks/17_choices
       - file: bibliography

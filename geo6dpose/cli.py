@@ -87,9 +87,22 @@ def cmd_demo(a) -> int:
 
 
 def cmd_tables(a) -> int:
+    from geo6dpose.errors import ConfigError
+    from geo6dpose.experiments import ray_grid
     from geo6dpose.experiments.grid import tables_command
 
-    tables_command(out=Path(a.out), tables=a.tables, subset=a.subset)
+    chunk = a.chunk_images or ray_grid.tasks.CHUNK_IMAGES
+    if chunk < 1:
+        raise ConfigError(f"--chunk-images must be >= 1, got {chunk}")
+    if a.dry_run:
+        ray_grid.dry_run_command(Path(a.out), tables=a.tables, subset=a.subset, chunk_images=chunk, device=a.device)
+    elif a.serial:
+        if a.device != "cpu":
+            raise ConfigError("--device applies to the Ray path; --serial runs on the CPU")
+        tables_command(out=Path(a.out), tables=a.tables, subset=a.subset)
+    else:
+        ray_grid.tables_command_ray(Path(a.out), tables=a.tables, subset=a.subset, ray_address=a.ray_address,
+                                    chunk_images=chunk, device=a.device)
     return 0
 
 
@@ -100,10 +113,31 @@ def cmd_bench(a) -> int:
     return 0
 
 
+def cmd_consistency(a) -> int:
+    from geo6dpose.experiments.consistency import consistency_command
+
+    consistency_command(a)
+    return 0
+
+
 def cmd_sweep(a) -> int:
     from geo6dpose.experiments.sweep import sweep_command
 
     return sweep_command(a)
+
+
+def cmd_onboard_mesh(a) -> int:
+    from geo6dpose.own_object import onboard_mesh_command
+
+    onboard_mesh_command(a)
+    return 0
+
+
+def cmd_pose(a) -> int:
+    from geo6dpose.own_object import pose_command
+
+    pose_command(a)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("estimate", help="estimate poses and write a BOP'19 result CSV")
     data_args(q)
     q.add_argument("--detections", default="gt", help="'gt' (GT visible masks) or a CNOS detections JSON")
-    q.add_argument("--protocol", choices=["cnos-tgt", "cnos-conf", "gt"], default=None,
+    q.add_argument("--protocol", choices=["cnos-tgt", "cnos-count", "cnos-conf", "gt"], default=None,
                    help="detection prior (default: gt for --detections gt, else cnos-tgt)")
     q.add_argument("--templates", required=True, help="template database folder (from onboard)")
     q.add_argument("--targets", default=None, help="targets JSON (default: the dataset's test_targets_bop19.json)")
@@ -173,6 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default="results")
     q.add_argument("--tables", default="all", help="comma-separated table ids, e.g. 2,6")
     q.add_argument("--subset", default=os.environ.get("GEO6D_SUBSET", "tiny"), choices=["tiny", "full"])
+    q.add_argument("--ray-address", default=None,
+                   help="Ray cluster to run on (default $RAY_ADDRESS, else a local instance); see docs/cluster.md")
+    q.add_argument("--serial", action="store_true", help="run in this process, without Ray")
+    q.add_argument("--dry-run", action="store_true", help="print the plan (tasks, images, estimated time); run nothing")
+    q.add_argument("--chunk-images", type=int, default=None, help="images per estimation task (default 50)")
+    q.add_argument("--device", default="cpu", help="backbone device of the Ray tasks: cpu or cuda (one GPU per task)")
     q.set_defaults(func=cmd_tables)
 
     q = sub.add_parser("bench", help="per-stage timings next to their compute floor")
@@ -180,6 +220,14 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--device", default="cpu")
     q.add_argument("--quick", action="store_true")
     q.set_defaults(func=cmd_bench)
+
+    q = sub.add_parser("consistency", help="do scene crops and templates show GT instances alike? (weight-free)")
+    data_args(q)
+    q.add_argument("--out", required=True, help="JSON: iou, scale_ratio, centre_offset_px (median/p10/p90), settings")
+    q.add_argument("--rule", choices=["scene", "paper", "both"], default="scene", help="template distance rule")
+    q.add_argument("--max-instances", type=int, default=None)
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=cmd_consistency)
 
     q = sub.add_parser("sweep", help="estimator over every image present, all protocols; exit 1 on any error")
     q.add_argument("--datasets-root", default=None, help="BOP datasets to include (default $GEO6D_DATASETS or data/bop)")
@@ -192,6 +240,35 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--delta", type=float, default=60.0, help="template in-plane step (deg), as onboard")
     q.add_argument("--device", default="cpu")
     q.set_defaults(func=cmd_sweep)
+
+    q = sub.add_parser("onboard-mesh", help="onboard your own object from a mesh file (no BOP dataset needed)")
+    q.add_argument("--mesh", required=True, help="mesh file trimesh reads: .ply, .obj, .glb, ... (textured or vertex-coloured)")
+    q.add_argument("--units", required=True, choices=["mm", "m"], help="what one mesh unit is (never guessed)")
+    q.add_argument("--out", required=True, help="object database folder to write")
+    _add_backbone_args(q)
+    q.add_argument("--alpha", type=float, default=25.0, help="view spacing on the sphere (deg; 40 = quick try)")
+    q.add_argument("--delta", type=float, default=60.0, help="in-plane rotation step (deg)")
+    q.add_argument("--working-distance-mm", type=float, default=None,
+                   help="typical camera-object distance of your images: templates are rendered at it")
+    q.add_argument("--template-focal", type=float, default=600.0, help="template focal length (px), default 600")
+    q.add_argument("--device", default="cpu")
+    q.set_defaults(func=cmd_onboard_mesh)
+
+    q = sub.add_parser("pose", help="pose of your own object in one RGB-D image, one or more masks")
+    q.add_argument("--templates", required=True, help="object database folder (from onboard-mesh)")
+    q.add_argument("--rgb", required=True, help="colour image")
+    q.add_argument("--depth", required=True, help="depth image (16-bit PNG or float .npy)")
+    q.add_argument("--depth-scale", type=float, default=None,
+                   help="mm per depth unit (1 = mm, 1000 = metres); default: the camera JSON's depth_scale, else 1")
+    cam = q.add_mutually_exclusive_group(required=True)
+    cam.add_argument("--K", default=None, help="intrinsics fx,fy,cx,cy in pixels")
+    cam.add_argument("--camera", default=None, help="camera JSON (fx, fy, cx, cy[, width, height, depth_scale], or cam_K)")
+    q.add_argument("--mask", required=True, action="append", help="mask image of one instance (repeat for several)")
+    q.add_argument("--out", required=True, help="pose JSON to write")
+    q.add_argument("--overlay", default=None, help="PNG with the estimated outline drawn on the image")
+    q.add_argument("--refine", choices=["none", "icp"], default="none", help="ICP after pose selection (default none)")
+    q.add_argument("--device", default="cpu")
+    q.set_defaults(func=cmd_pose)
     return p
 
 

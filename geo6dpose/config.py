@@ -45,6 +45,11 @@ class OnboardingConfig:
     alpha_deg: float = 25.0  # view spacing on the Fibonacci sphere
     delta_deg: float = 60.0  # in-plane rotation step
     object_px: float = 420.0 * 0.8  # d_px: apparent object diameter in the 420 px template
+    # How far templates are rendered (geo6dpose.onboarding.templates): "scene" = at the test split's
+    # typical object distance, focal scaled to keep d_px (FoundPose; the scene's perspective);
+    # "paper" = the dataset focal and z = f d / d_px (the paper's literal rule, ~1.7 d on LM-O).
+    template_distance: str = "scene"
+    scene_distance_mm: float | None = None  # the "scene" distance; None = resolved from the dataset at onboarding
     pca_dim: int | None = 256  # None = no PCA
     pca_seed: int = 0
     supersample: int = 2  # anti-aliasing factor of the template renders
@@ -67,6 +72,11 @@ class InferenceConfig:
     tau_diameter_fraction: float = 0.05
     min_inliers: int = 6
     min_scene_points: int = 20
+    # Scene geometry (geo6dpose.inference.crop): a patch's depth is the "median" of the valid in-mask
+    # depths over the patch, or the "centre" pixel's; the crop scale is referenced to the
+    # model "centre" (the templates' reference) or to the visible "surface" (the former rule).
+    patch_depth: str = "median"
+    crop_reference: str = "centre"
     selector: str = "wae"  # "wae" | "max_inliers"
     refit_inliers: bool = True  # final Kabsch on all inliers (the paper does not say)
     wae_model_points: int = 1000

@@ -6,7 +6,9 @@ source folder, so both are staged into ``book/_build/src`` (``notebooks/`` besid
 then ``jupyter-book build -W --all`` runs: every notebook is executed on every build (``execute_notebooks: force``),
 any cell error or Sphinx warning fails the build. The HTML lands in ``book/_build/html``.
 
-Prints each notebook's execution time (from MyST-NB's log) and the total build time.
+Prints each notebook's execution time (from MyST-NB's log) and the total build time, then checks
+that the HTML reads offline: a page that loads a script or stylesheet from outside the build
+folder fails the build (``--list-external-urls`` lists every external URL of a built book).
 """
 from __future__ import annotations
 
@@ -102,13 +104,27 @@ def build() -> tuple[int, dict[str, float], float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argparse.ArgumentParser(prog="python -m geo6dpose.experiments.book_build",
-                            description=__doc__.split("\n")[0]).parse_args(argv)
+    from geo6dpose.experiments import book_offline
+
+    ap = argparse.ArgumentParser(prog="python -m geo6dpose.experiments.book_build",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--list-external-urls", nargs="?", const=BOOK / "_build" / "html", type=Path, metavar="HTML_DIR",
+                    help="print the external URLs of a built book (default book/_build/html) instead of building")
+    args = ap.parse_args(argv)
     try:
+        if args.list_external_urls:
+            print(book_offline.format_url_list(book_offline.scan(args.list_external_urls), str(args.list_external_urls)))
+            return 0
         rc, times, total = build()
+        external = book_offline.scan(BOOK / "_build" / "html").of_kind("load") if rc == 0 else []
     except (ConfigError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if external:
+        print("\npages load files from outside the build folder (they will not work offline):")
+        for u in external:
+            print(f"  {u.page}: <{u.tag}> {u.url}")
+        rc = 1
     print("\nnotebook execution times (s):")
     for name, s in sorted(times.items()):
         print(f"  {name:40s} {s:8.1f}")

@@ -7,13 +7,21 @@ object appear at the template scale. The crop is then a homography of the image,
 position in the image. All 3D quantities stay in the real camera frame: crop pixels are mapped
 back through ``H^-1`` to read the real depth.
 
-Scale: a template shows the object (diameter d) at distance z_R with focal f_R, i.e. d_px =
-f_R d / z_R pixels across. The instance at distance rho (median range of its masked depth)
-appears equally large in the crop when ``f_crop = d_px rho / d``. Without valid depth the mask
-box is used instead: its longer side maps to ``BOX_FRACTION * d_px`` pixels.
+Scale: a template shows the object (diameter d) with its model-box centre at distance z_R and
+focal f_R, i.e. d_px = f_R d / z_R pixels across. The instance whose centre is at range rho
+appears equally large in the crop when ``f_crop = d_px rho / d``. The depth only measures the
+visible surface, which lies nearer than the centre: rho = the median range of the masked depth
+plus the object's ``surface_to_centre_mm`` (the median of the same gap over its templates, stored
+at onboarding), so crop and template share one reference point. Without valid depth the mask box
+is used instead: its longer side maps to ``BOX_FRACTION * d_px`` pixels.
+
+Patch depth: a scene patch's 3D point is its centre pixel back-projected with the median of the
+valid, in-mask depths sampled over the patch (a 4x4 grid), so one missing or bleeding depth pixel
+at the patch centre neither drops the patch nor moves its point onto the background.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -26,6 +34,8 @@ BOX_FRACTION = 0.75  # typical ratio of a template's box side to d_px (views var
 # give f ~ 0, a crop spanning ~180 degrees and a singular homography. 0.05 S caps the crop's field of
 # view at 2 atan(10) ~ 169 degrees; no real instance comes near it (LM-O crops: f ~ 3-8 S).
 MIN_FOCAL_FRACTION = 0.05
+PATCH_DEPTH_SAMPLES = 4  # per side: a 4x4 grid over the central half of each patch
+PATCH_DEPTH_SPAN = 1.0  # fraction of the patch side the grid spans
 
 
 @dataclass(frozen=True)
@@ -37,7 +47,8 @@ class CropCamera:
         R_crop_from_cam: (3x3) rotation of the real camera frame into the virtual one.
         H_crop_from_image: (3x3) homography from real image pixels to crop pixels.
         size: S.
-        range_mm: rho, the distance used for the scale (None when the box gave the scale).
+        range_mm: rho, the estimated range of the model centre used for the scale (None when
+            the box gave the scale).
     """
 
     K_crop: np.ndarray
@@ -80,8 +91,11 @@ def valid_depth(depth: np.ndarray | None) -> np.ndarray | None:
 
 
 def crop_camera(K: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, diameter: float,
-                object_px: float, size: int) -> CropCamera | None:
-    """Virtual camera for the instance in ``mask (HxW bool)``; None for an empty mask."""
+                object_px: float, size: int, surface_to_centre_mm: float = 0.0) -> CropCamera | None:
+    """Virtual camera for the instance in ``mask (HxW bool)``; None for an empty mask.
+
+    ``surface_to_centre_mm``: added to the visible surface's median range to estimate the model
+    centre's range (module docstring; 0 reproduces the surface-referenced scale)."""
     box = mask_box(mask)
     if box is None:
         return None
@@ -98,7 +112,7 @@ def crop_camera(K: np.ndarray, mask: np.ndarray, depth: np.ndarray | None, diame
         if sel.any():
             vs, us = np.nonzero(sel)
             pts = backproject(K, np.stack([us, vs], 1).astype(np.float64), depth[vs, us].astype(np.float64))
-            rho = float(np.median(np.linalg.norm(pts, axis=1)))
+            rho = float(np.median(np.linalg.norm(pts, axis=1))) + float(surface_to_centre_mm)
     if rho is not None:
         f = object_px * rho / diameter
     else:
@@ -120,22 +134,46 @@ def warp(image: np.ndarray, crop: CropCamera, nearest: bool = False) -> np.ndarr
     return out.astype(bool) if image.dtype == bool else out
 
 
-def scene_patch_points(crop: CropCamera, uv_crop: np.ndarray, mask: np.ndarray, depth: np.ndarray | None,
-                       K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """3D points (real camera frame) of crop pixels ``uv_crop (Nx2)``.
-
-    Each crop pixel is mapped to the nearest real pixel; it is valid when that pixel is inside
-    the image, inside the mask and has finite positive depth. Returns ``(valid (N,), xyz (Nx3))``.
-    """
-    H, W = mask.shape
+def _image_pixels(crop: CropCamera, uv_crop: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest real pixels ``(N x 2) int`` of crop pixels ``uv_crop (Nx2)`` and whether each is inside."""
+    H, W = shape
     uv = np.rint(crop.crop_to_image(uv_crop)).astype(np.int64)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    u, v = np.clip(uv[:, 0], 0, W - 1), np.clip(uv[:, 1], 0, H - 1)
-    ok = valid_depth(depth)
-    valid = inside & mask[v, u] & (ok[v, u] if ok is not None else False)
+    return np.stack([np.clip(uv[:, 0], 0, W - 1), np.clip(uv[:, 1], 0, H - 1)], 1), inside
+
+
+def scene_patch_points(crop: CropCamera, uv_crop: np.ndarray, mask: np.ndarray, depth: np.ndarray | None,
+                       K: np.ndarray, patch_size: int | None = None,
+                       samples: int = PATCH_DEPTH_SAMPLES) -> tuple[np.ndarray, np.ndarray]:
+    """3D points (real camera frame) of the patches centred at crop pixels ``uv_crop (Nx2)``.
+
+    Each patch centre is mapped to the nearest real pixel (which must be inside the image and the
+    mask). Its depth is the median of the valid in-mask depths at the real pixels of a
+    ``samples x samples`` grid over the ``patch_size`` patch (module docstring);
+    ``patch_size=None`` reads the centre pixel only. Returns ``(valid (N,), xyz (Nx3))``.
+    """
+    uv, inside = _image_pixels(crop, uv_crop, mask.shape)
+    valid = inside & mask[uv[:, 1], uv[:, 0]]
     xyz = np.zeros((len(uv), 3), np.float32)
+    ok = valid_depth(depth)
+    if ok is None:
+        return np.zeros(len(uv), bool), xyz
+    if patch_size is None:
+        offsets = np.zeros((1, 2))
+    else:
+        q = (np.arange(samples) + 0.5) / samples - 0.5  # cell centres in (-0.5, 0.5)
+        offsets = PATCH_DEPTH_SPAN * patch_size * np.stack(np.meshgrid(q, q, indexing="ij"), -1).reshape(-1, 2)
+    n, m = len(uv_crop), len(offsets)
+    suv, sin = _image_pixels(crop, (uv_crop[:, None, :] + offsets[None]).reshape(-1, 2), mask.shape)
+    su, sv = suv[:, 0], suv[:, 1]
+    good = (sin & mask[sv, su] & ok[sv, su]).reshape(n, m)
+    z = np.where(good, depth[sv, su].reshape(n, m), np.nan)
+    with warnings.catch_warnings():  # all-NaN rows: no valid sample, the patch is dropped
+        warnings.simplefilter("ignore", RuntimeWarning)
+        zmed = np.nanmedian(z, axis=1) if m > 1 else z[:, 0]
+    valid &= np.isfinite(zmed)
     if valid.any():
-        xyz[valid] = backproject(K, uv[valid].astype(np.float64), depth[v[valid], u[valid]].astype(np.float64))
+        xyz[valid] = backproject(K, uv[valid].astype(np.float64), zmed[valid].astype(np.float64))
     return valid, xyz
 
 

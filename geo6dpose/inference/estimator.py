@@ -7,9 +7,10 @@ top-k, RANSAC-Kabsch on the 3D-3D correspondences of each top-k template (one ba
 and selection by the Weighted Alignment Error (or max inliers, the ablation).
 
 Fallback (never a crash): with fewer than ``min_scene_points`` valid scene patches, or no
-hypothesis with ``min_inliers`` inliers, the best-scoring template's rotation is placed at the
-instance's median depth (box scale when depth is missing), centred on the mask; the estimate is
-flagged with the reason.
+hypothesis with ``min_inliers`` inliers, the best-scoring template's rotation is placed with the
+model centre at the crop's centre range (the masked depth's median range plus the object's
+surface-to-centre offset; box scale when depth is missing) on the ray through the mask box's
+centre; the estimate is flagged with the reason.
 
 Confidence (the CSV ``score`` that BOP's top-inst_count selection uses):
 ``score = 1 / (1 + WAE / tau)`` with tau = 0.05 d, in (0, 1]; fallback poses get
@@ -25,6 +26,7 @@ import numpy as np
 import torch
 
 from geo6dpose.config import InferenceConfig, torch_dtype
+from geo6dpose.errors import ConfigError
 from geo6dpose.features.patches import foreground_patches, patch_centres
 from geo6dpose.geometry import make_transform
 from geo6dpose.inference import crop as cropping
@@ -129,6 +131,9 @@ class Geo6DPoseEstimator:
         self.cfg, self.backbone, self.objects, self.databases = cfg, backbone, objects, databases
         if check_refiner(cfg.refine) == "icp":
             load_open3d()  # its ~1 s import would otherwise land in the first instance's refine time
+        for name, allowed in (("patch_depth", ("median", "centre")), ("crop_reference", ("centre", "surface"))):
+            if getattr(cfg, name) not in allowed:
+                raise ConfigError(f"InferenceConfig.{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
         self.device = torch.device(cfg.device)
         self.dtype = torch_dtype("InferenceConfig.dtype", cfg.dtype)  # backbone
         self.matching_dtype = torch_dtype("InferenceConfig.matching_dtype", cfg.matching_dtype)
@@ -137,6 +142,13 @@ class Geo6DPoseEstimator:
         self._templates: dict[int, tuple] = {}
         g, P = backbone.grid, backbone.patch_size
         self.uv_crop = patch_centres(g, P)
+
+    def surface_to_centre_mm(self, obj_id: int) -> float:
+        """The object's crop scale reference offset (:mod:`geo6dpose.inference.crop`), from its
+        database (0 for databases built before it was stored, or with ``crop_reference="surface"``)."""
+        if self.cfg.crop_reference == "surface":
+            return 0.0
+        return float(self.databases[obj_id].meta.get("surface_to_centre_mm", 0.0))
 
     def padded(self, obj_id: int):
         """The object's templates as padded tensors in the matching dtype (for notebooks; built
@@ -178,7 +190,8 @@ class Geo6DPoseEstimator:
         for inst in instances:
             obj = self.objects[inst.obj_id]
             mask = np.asarray(inst.mask, bool)
-            cam = cropping.crop_camera(K, mask, depth, obj.diameter, self.object_px, S)
+            cam = cropping.crop_camera(K, mask, depth, obj.diameter, self.object_px, S,
+                                       self.surface_to_centre_mm(inst.obj_id))
             crops.append(cam)
             if cam is not None:
                 images.append(cropping.warp(rgb, cam))
@@ -203,7 +216,8 @@ class Geo6DPoseEstimator:
         mask = np.asarray(inst.mask, bool)
         t = time.perf_counter()
         fg = foreground_patches(cropping.warp(mask, cam, nearest=True), g, P)
-        has_depth, xyz = cropping.scene_patch_points(cam, self.uv_crop, mask, depth, K)
+        has_depth, xyz = cropping.scene_patch_points(cam, self.uv_crop, mask, depth, K,
+                                                     patch_size=P if cfg.patch_depth == "median" else None)
         keep = fg & has_depth
         n_s = int(keep.sum())
         # without enough 3D support, still rank templates on the foreground patches for the fallback
@@ -285,7 +299,8 @@ class Geo6DPoseEstimator:
         return replace(r, time_s=time.perf_counter() - t0)
 
     def _fallback(self, inst, cam, db, tpl_index, n_s, reason, depth, K, tpl_score: float = 0.0) -> PoseResult:
-        """Best template's rotation at the instance's range, on the ray through the mask centre."""
+        """Best template's rotation with the model centre at the crop's centre range (``cam.range_mm``),
+        on the ray through the mask box centre."""
         obj = self.objects[inst.obj_id]
         db = db or self.databases[inst.obj_id]
         T_tpl = db.T_cam_from_obj[max(tpl_index, 0)]

@@ -23,7 +23,8 @@ from geo6dpose.features.patches import foreground_patches, patch_points
 from geo6dpose.features.pca import fit_pca
 from geo6dpose.mesh import Mesh
 from geo6dpose.onboarding.database import TemplateDatabase
-from geo6dpose.onboarding.templates import TemplateView, render_templates, template_camera, template_poses
+from geo6dpose.onboarding.templates import (TemplateView, model_centre, render_templates, scene_distance,
+                                             surface_to_centre_mm, template_camera, template_focal, template_poses)
 from geo6dpose.provenance import provenance
 
 #: Rendered templates the render thread may hold ahead of the feature extractor.
@@ -89,7 +90,8 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
 
     Args:
         mesh: model in mm.  diameter: models_info diameter (mm).
-        camera: dataset intrinsics (only the focal length is used, see ``template_camera``).
+        camera: dataset intrinsics (only its focal length is used, and only by the ``paper``
+            template rule or when ``cfg.scene_distance_mm`` is None; see ``templates``).
         backbone: a loaded :class:`geo6dpose.features.backbones.Backbone`.
         renderer: a :class:`geo6dpose.render.Renderer`.
         feature_dtype: overrides ``cfg.feature_dtype`` (``float32`` | ``bfloat16``); the database's
@@ -104,9 +106,11 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
     dtype = torch_dtype("OnboardingConfig.feature_dtype", cfg.feature_dtype)
     t0 = time.perf_counter()
     S, P, g = backbone.input_size, backbone.patch_size, backbone.grid
-    K_R = template_camera(camera, S)
+    K_R = template_camera(camera, S, template_focal(camera, diameter, cfg.template_distance, cfg.object_px,
+                                                    cfg.scene_distance_mm))
     poses = template_poses(mesh, diameter, K_R, cfg.alpha_deg, cfg.delta_deg, cfg.object_px)
-    feats, pts, pidx, counts = [], [], [], []
+    centre = model_centre(mesh)
+    feats, pts, pidx, counts, gaps = [], [], [], [], []
     views = render_templates(mesh, poses, K_R, renderer, supersample=cfg.supersample, ambient=cfg.ambient,
                              light_intensity=cfg.light_intensity)
     if prefetch is None:
@@ -131,6 +135,7 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
             pts.append(patch_points(v.xyz, fg, g, P)[fg])
             pidx.append(np.nonzero(fg)[0].astype(np.int16))
             counts.append(int(fg.sum()))
+            gaps.append(surface_to_centre_mm(v.xyz, v.mask, v.T_cam_from_obj, centre))
         bar.update(len(batch))
     bar.close()
     raw = np.concatenate(feats) if feats else np.zeros((0, backbone.feature_dim), np.float16)
@@ -142,6 +147,10 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
         "config": to_dict(cfg), "config_hash": config_hash(hashed_config(cfg)), "backbone": backbone.name,
         "backbone_weights": backbone.weights_label, "feature_dtype": cfg.feature_dtype, "diameter": float(diameter),
         "num_templates": len(poses), "feature_dim": int(raw.shape[1]), "pca_dim": pca.out_dim,
+        # the crop's scale reference (geo6dpose.inference.crop): median over the templates of the
+        # model centre's range minus the visible surface's median range
+        "template_distance_mm": float(K_R.f_mean * diameter / cfg.object_px),
+        "surface_to_centre_mm": float(np.median(gaps)) if gaps else 0.0,
         "timings_s": {"render": t_render, "features": t_feat, "pca": t_pca, "total": time.perf_counter() - t0},
         **provenance(),
     }
@@ -176,6 +185,15 @@ def onboarding_key(cfg: OnboardingConfig, camera: CameraIntrinsics, dataset_name
     return config_hash(key)
 
 
+def resolve_template_distance(cfg: OnboardingConfig, dataset) -> OnboardingConfig:
+    """``cfg`` with ``scene_distance_mm`` set from ``dataset`` under the ``scene`` rule (unchanged
+    otherwise, or when the dataset has no distance to give: the paper rule then applies)."""
+    if cfg.template_distance != "scene" or cfg.scene_distance_mm is not None:
+        return cfg
+    z, _ = scene_distance(dataset)
+    return cfg if z is None else replace(cfg, scene_distance_mm=round(z, 2))
+
+
 def database_dir(out: Path, key: str, obj_id: int) -> Path:
     return Path(out) / key / f"obj_{obj_id:06d}"
 
@@ -185,8 +203,11 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
                     progress: bool = True, log=print) -> dict[int, Path]:
     """Onboard objects of a :class:`BopDataset` into ``out``; objects already done are skipped.
 
-    Returns ``{obj_id: database folder}``. The template focal length is the dataset camera's
-    (first test image); datasets with one fixed camera (all BOP core datasets) are exact.
+    Returns ``{obj_id: database folder}``. Under the ``scene`` template rule an unset
+    ``cfg.scene_distance_mm`` is resolved here (:func:`scene_distance`), and templates do not
+    depend on the dataset camera at all, so per-image cameras (YCB-V) change nothing; under the
+    ``paper`` rule the template focal length is the first test image's (exact for datasets with
+    one fixed camera). The scene crop always uses each image's own K.
     """
     from geo6dpose.features.backbones import load_backbone
     from geo6dpose.render import Renderer
@@ -202,6 +223,7 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
     if feature_dtype is not None:  # the former keyword; the config field is the setting
         cfg = replace(cfg, feature_dtype=feature_dtype)
     torch_dtype("OnboardingConfig.feature_dtype", cfg.feature_dtype)
+    cfg = resolve_template_distance(cfg, dataset)
     key = onboarding_key(cfg, camera, dataset.name)
     todo, done = [], {}
     for oid in obj_ids:
@@ -217,8 +239,11 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
         todo.append((oid, folder, model_digest))
     if todo:
         backbone = backbone or load_backbone(cfg.backbone, device=device)
+        where = (f"templates at {cfg.scene_distance_mm:g} mm ({scene_distance(dataset)[1]})"
+                 if cfg.template_distance == "scene" and cfg.scene_distance_mm is not None
+                 else "templates at z = f d / d_px (paper rule)")
         log(f"onboarding {len(todo)} object(s) of {dataset.name} with {backbone.name} "
-            f"[{backbone.weights_label}] -> {Path(out) / key}")
+            f"[{backbone.weights_label}], {where} -> {Path(out) / key}")
         renderer = Renderer(backbone.input_size, backbone.input_size)
         try:
             for oid, folder, digest in todo:
