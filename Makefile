@@ -13,7 +13,7 @@ DEVICE ?= cpu
 GEO6D_SUBSET ?= tiny
 export GEO6D_SUBSET
 
-.PHONY: setup system-deps lock test test-fast demo data tiny weights tables book bench sweep mutation clean help
+.PHONY: setup system-deps lock test test-fast demo data tiny lmo-rgb weights tables book bench sweep mutation clean help
 
 help:
 	@echo "make setup   -- create $(VENV) from environment.lock (+ Debian packages when run as root)"
@@ -61,6 +61,10 @@ data:
 
 tiny:
 	$(PY) -m data_scripts.make_tiny --src $${GEO6D_DATASETS:-data/bop} --out data/tiny
+
+# LM-O real RGB, rendered depth: the 100 real LM-O test images of ../shared/data as a BOP folder
+lmo-rgb:
+	$(PY) -m data_scripts.make_lmo_rgb --out data/lmo_rgb
 
 weights:
 	$(PY) -m data_scripts.fetch --weights $(BACKBONE) $(if $(DRY_RUN),--dry-run,)

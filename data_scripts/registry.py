@@ -17,12 +17,23 @@ Sources (checked when this file was written):
 Hugging Face LFS pointer (which carries the sha256 and byte size) or another public record was
 found, ``provenance`` says which. A ``None`` hash is recorded on first download in
 ``<root>/.geo6d_hashes.json`` and verified on every later download (see ``download.py``).
+
+Test-only overrides (the rehearsal, ``tests/test_rehearsal.py``, against
+``data_scripts/fake_bop_server.py`` on 127.0.0.1; never set them otherwise):
+
+* ``GEO6D_URL_BASE=http://127.0.0.1:PORT``: every URL ``https://HOST/PATH`` becomes
+  ``BASE/HOST/PATH`` (:func:`rebase`), so the host and the path of each file are still checked;
+* ``GEO6D_TEST_HASHES=manifest.json``: ``{file name: {size, sha256}}`` replaces the registry's
+  size and sha256 of the files it names (the published values belong to the real archives); the
+  downloads are verified against those values as usual.
 """
 from __future__ import annotations
 
+import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from urllib.parse import urlsplit
 
 from geo6dpose.errors import ConfigError
 from geo6dpose.paths import DEFAULT_DATASETS_ROOT, datasets_root, detections_path, detections_relpath  # noqa: F401 (re-exported)
@@ -36,6 +47,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_WEIGHTS_DIR = Path("~/.cache/geo6dpose/weights")
 
 NOT_PUBLISHED = "sha256 not published by BOP; recorded on first download"
+URL_BASE_ENV = "GEO6D_URL_BASE"  # test only: serve every URL from a local server
+TEST_HASHES_ENV = "GEO6D_TEST_HASHES"  # test only: sizes/hashes of the local server's files
 
 
 @dataclass(frozen=True)
@@ -48,6 +61,8 @@ class BopDataset:
         test_split: folder of the BOP'19 test images (``test`` or ``test_primesense``).
         image_dirs: per-scene image folders of that split (ITODD is grey-scale).
         licence: dataset licence as the BOP website / HF dataset card states it.
+        models_dir: model folder the models archive installs and the library renders from
+            (T-LESS ships ``models_cad/``, ``models_eval/`` and ``models_reconst/``, no ``models/``).
     """
 
     name: str
@@ -55,6 +70,7 @@ class BopDataset:
     test_split: str
     image_dirs: tuple[str, ...]
     licence: str
+    models_dir: str = "models"
 
 
 @dataclass(frozen=True)
@@ -109,7 +125,7 @@ DATASETS: dict[str, BopDataset] = {
     d.name: d
     for d in (
         BopDataset("lmo", "Linemod-Occluded", "test", ("rgb", "depth"), "CC BY-SA 4.0"),
-        BopDataset("tless", "T-LESS", "test_primesense", ("rgb", "depth"), "CC BY 4.0"),
+        BopDataset("tless", "T-LESS", "test_primesense", ("rgb", "depth"), "CC BY 4.0", "models_cad"),
         BopDataset("tudl", "TU Dresden Light", "test", ("rgb", "depth"), "CC BY-SA 4.0"),
         BopDataset("icbin", "IC-BIN", "test", ("rgb", "depth"), "CC BY-SA 4.0"),
         BopDataset("itodd", "MVTec ITODD", "test", ("gray", "depth"), "CC BY-NC-SA 4.0"),
@@ -180,14 +196,15 @@ def dataset_files(name: str) -> tuple[RemoteFile, ...]:
     """The three archives of a BOP dataset: base (cameras, ``test_targets_bop19.json``), models,
     BOP'19 test images. All extract into ``<root>/<name>/``."""
     ds = dataset(name)
-    return (
+    return tuple(_test_overrides(f) for f in (
         _archive(ds, "base", f"{ds.name}_base.zip", f"{ds.title}: camera, dataset info, test_targets_bop19.json",
                  "test_targets_bop19.json"),
-        _archive(ds, "models", f"{ds.name}_models.zip", f"{ds.title}: CAD models (mm), models_eval, models_info.json",
-                 "models/models_info.json"),
-        _archive(ds, "test", _test_archive_name(ds), f"{ds.title}: BOP'19 test images ({ds.test_split}/) with GT",
-                 ds.test_split),
-    )
+        _archive(ds, "models", f"{ds.name}_models.zip",
+                 f"{ds.title}: CAD models (mm) in {ds.models_dir}/, models_eval, models_info.json",
+                 f"{ds.models_dir}/models_info.json"),
+        _archive(ds, "test", _test_archive_name(ds), f"{ds.title}: BOP'19 test images ({ds.test_split}/)"
+                 f"{'' if ds.name in ('hb', 'itodd') else ' with GT'}", ds.test_split),
+    ))
 
 
 # CNOS (FastSAM) default detections of the BOP'23 unseen-object tasks: one file per dataset;
@@ -212,7 +229,7 @@ def detection_file(name: str) -> RemoteFile:
     ds = dataset(name)
     filename = f"cnos-fastsam_{ds.name}-test_{_CNOS_UUIDS[ds.name]}.json"
     size = _CNOS_SIZES.get(ds.name)
-    return RemoteFile(
+    return _test_overrides(RemoteFile(
         key=f"detections/{ds.name}",
         filename=filename,
         urls=(f"{CNOS_HF}/{filename}",),
@@ -224,7 +241,7 @@ def detection_file(name: str) -> RemoteFile:
         kind="file",
         dest=detections_relpath(ds.name),
         approx_size=size,
-    )
+    ))
 
 
 # DINOv2: official checkpoints (Apache-2.0). Sizes are unknown here; the approximation is the
@@ -294,7 +311,7 @@ def dataset(name: str) -> BopDataset:
 
 def weights_file(name: str) -> RemoteFile:
     try:
-        return WEIGHTS[name]
+        return _test_overrides(WEIGHTS[name])
     except KeyError:
         raise ConfigError(f"unknown backbone weights '{name}'; known: {' '.join(WEIGHTS)}") from None
 
@@ -314,4 +331,31 @@ def all_files() -> tuple[RemoteFile, ...]:
     """Every registered file (datasets, detections, weights), for documentation and checks."""
     files = [f for d in DATASETS for f in dataset_files(d)]
     files += [detection_file(d) for d in DATASETS]
-    return tuple(files) + tuple(WEIGHTS.values())
+    return tuple(files) + tuple(weights_file(w) for w in WEIGHTS)
+
+
+def rebase(url: str) -> str:
+    """``url`` unchanged, or ``$GEO6D_URL_BASE/<host>/<path>`` when that test-only variable is set."""
+    base = os.environ.get(URL_BASE_ENV)
+    if not base:
+        return url
+    u = urlsplit(url)
+    return f"{base.rstrip('/')}/{u.netloc}{u.path}"
+
+
+def _test_overrides(rf: RemoteFile) -> RemoteFile:
+    """``rf`` with the test-only overrides of the module docstring applied (none when unset)."""
+    if not (os.environ.get(URL_BASE_ENV) or os.environ.get(TEST_HASHES_ENV)):
+        return rf
+    rf = replace(rf, urls=tuple(rebase(u) for u in rf.urls))
+    manifest = os.environ.get(TEST_HASHES_ENV)
+    if manifest:
+        try:
+            entries = json.loads(Path(manifest).read_text())
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"{TEST_HASHES_ENV}={manifest}: unreadable test manifest ({e})") from None
+        e = entries.get(rf.filename)
+        if e is not None:
+            rf = replace(rf, size=int(e["size"]), sha256=str(e["sha256"]), approx_size=int(e["size"]),
+                         provenance=f"test manifest {manifest} (not the published file)")
+    return rf

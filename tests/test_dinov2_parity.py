@@ -313,3 +313,87 @@ def test_bf16_onednn_and_plain_linears_agree(image, tmp_path, monkeypatch):
     if len(out) == 2:
         assert _cos(out[True], out[False]).min() > 0.9999
         assert not torch.equal(out[True], out[False])  # two different kernels really ran
+
+
+# ---- read-out convention: (layer=k+1, final_norm=True) == official norm(blocks[k]) ----------------
+# Two checks per block k. (1) Bit-identical: the read-out convention alone (which block, the
+# final norm, dropping cls and registers), on the same modules: a forward hook on blocks[k] of
+# the network built from the checkpoint, then its norm, against load_backbone's output.
+# (2) Against the official code's own blocks and norm: equal up to float rounding (measured
+# max |diff| ~1.4e-6 at blocks[0]), because our attention is torch's fused
+# scaled_dot_product_attention where the official Attention computes softmax(q k^T) v by hand.
+
+READOUT_BLOCKS = (0, 8, 9, 11)  # first, the paper's "layer 9", FoundPose's blocks[9], last
+READOUT_TOL = 1e-5
+READOUT_SIZE = 224  # 16x16 patches: the convention does not depend on the size, CI time does
+
+
+@pytest.fixture(scope="module")
+def small_image(image) -> torch.Tensor:
+    return image[:, :, :READOUT_SIZE, :READOUT_SIZE].contiguous()
+
+
+def _hooked_norm_outputs(blocks, norm, x_tokens: torch.Tensor, n_prefix: int) -> dict[int, torch.Tensor]:
+    """``blocks`` run in sequence on ``x_tokens``; a forward hook on each ``blocks[k]``
+    (k in READOUT_BLOCKS) takes its output, then ``norm``; patch tokens after ``n_prefix``."""
+    hooked = {}
+    handles = [blocks[k].register_forward_hook(lambda m, a, out, k=k: hooked.__setitem__(k, out))
+               for k in READOUT_BLOCKS]
+    with torch.inference_mode():
+        t = x_tokens
+        for blk in blocks:
+            t = blk(t)
+        refs = {k: norm(hooked[k])[:, n_prefix:] for k in READOUT_BLOCKS}
+    for h in handles:
+        h.remove()
+    return refs
+
+
+def _check_readouts(name: str, ckpt, image, official_refs: dict, n_prefix: int) -> None:
+    sd = torch.load(ckpt, weights_only=True)
+    same = DinoViT(BACKBONES[name].vit_arch())
+    same.load_state_dict(sd)
+    with torch.inference_mode():
+        x = same.tokens(_normalise(image))
+    exact_refs = _hooked_norm_outputs(same.blocks, same.norm, x, n_prefix)
+    for k in READOUT_BLOCKS:
+        bb = load_backbone(BackboneConfig(name=name, weights=str(ckpt), layer=k + 1, final_norm=True,
+                                          image_size=READOUT_SIZE))
+        ours = bb.extract(image).reshape(exact_refs[k].shape)
+        assert torch.equal(ours, exact_refs[k]), f"{name} blocks[{k}]: read-out differs from hook + norm"
+        diff = (ours - official_refs[k]).abs().max().item()
+        assert diff < READOUT_TOL, f"{name} blocks[{k}] vs official modules: max |diff| {diff:.2e}"
+    # not trivially equal: the read-outs of neighbouring blocks differ
+    assert (official_refs[8] - official_refs[9]).abs().max() > 1e-2
+
+
+def test_layer_plus_one_with_final_norm_is_official_blocks_k_then_norm(small_image, tmp_path):
+    """Without registers: the whole official model (its own tokens, blocks and norm), hooked on
+    blocks[k]; ours loads the same official checkpoint."""
+    image = small_image
+    official = _official(vits.vit_small, seed=7)
+    ckpt = tmp_path / "dinov2_vits14_pretrain.pth"
+    torch.save(official.state_dict(), ckpt)
+    with torch.inference_mode():
+        x = official.prepare_tokens_with_masks(_normalise(image))
+    _check_readouts("dinov2_vits14", ckpt, image, _hooked_norm_outputs(official.blocks, official.norm, x, 1), 1)
+
+
+def test_readout_with_registers_is_official_blocks_k_then_norm(small_image, tmp_path):
+    """With 4 registers (PyPI dinov2 predates them, so the official *blocks and norm* run on our
+    [cls, 4 registers, patches] tokens, which test_registers_compact_vit_matches_transformers
+    checks): the read-out skips cls and the registers and applies the final norm after blocks[k]."""
+    image = small_image
+    torch.manual_seed(8)
+    net = DinoViT(BACKBONES["dinov2_vits14_reg"].vit_arch())
+    net.init_random(8)
+    sd = _perturb(net, 8).state_dict()
+    ckpt = tmp_path / "dinov2_vits14_reg_pretrain.pth"
+    torch.save(sd, ckpt)
+    official = vits.vit_small(patch_size=14, img_size=518, init_values=1.0, block_chunks=0).eval()
+    official.load_state_dict({k: v for k, v in sd.items() if k != "register_tokens"}, strict=True)
+    with torch.inference_mode():
+        x = net.tokens(_normalise(image))
+    assert x.shape[1] == 1 + 4 + (READOUT_SIZE // 14) ** 2
+    refs = _hooked_norm_outputs(official.blocks, official.norm, x, 1 + 4)
+    _check_readouts("dinov2_vits14_reg", ckpt, image, refs, 1 + 4)

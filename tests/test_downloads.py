@@ -437,3 +437,35 @@ def test_cli_errors_are_one_line(argv, msg, capsys):
 
 def test_errors_are_geo6d_errors():
     assert issubclass(DownloadError, Geo6DError) and issubclass(VerificationError, DownloadError)
+
+
+# ---- T-LESS models marker and the test-only overrides of the rehearsal ----------------------------
+
+
+def test_model_markers_follow_each_datasets_model_folder():
+    markers = {d: registry.dataset_files(d)[1].marker for d in registry.DATASETS}
+    assert markers["tless"] == "tless/models_cad/models_info.json"  # T-LESS ships no models/
+    assert all(m == f"{d}/models/models_info.json" for d, m in markers.items() if d != "tless")
+    assert [f.filename for f in registry.dataset_files("hb")][2] == "hb_test_primesense_bop19.zip"
+    assert "with GT" not in registry.dataset_files("itodd")[2].what
+
+
+def test_url_base_and_test_hashes_are_test_only_overrides(tmp_path, monkeypatch):
+    monkeypatch.delenv(registry.URL_BASE_ENV, raising=False)
+    monkeypatch.delenv(registry.TEST_HASHES_ENV, raising=False)
+    real = registry.dataset_files("lmo")[0]
+    assert real.urls[0] == "https://huggingface.co/datasets/bop-benchmark/lmo/resolve/main/lmo_base.zip"
+    manifest = tmp_path / "manifest.json"
+    manifest.write_text(json.dumps({"lmo_base.zip": {"size": 7, "sha256": "ab" * 32}}))
+    monkeypatch.setenv(registry.URL_BASE_ENV, "http://127.0.0.1:9/")
+    monkeypatch.setenv(registry.TEST_HASHES_ENV, str(manifest))
+    base, models = registry.dataset_files("lmo")[:2]
+    assert base.urls[0] == "http://127.0.0.1:9/huggingface.co/datasets/bop-benchmark/lmo/resolve/main/lmo_base.zip"
+    assert base.urls[1] == "http://127.0.0.1:9/bop.felk.cvut.cz/media/data/bop_datasets/lmo_base.zip"
+    assert (base.size, base.sha256) == (7, "ab" * 32) and "test manifest" in base.provenance
+    assert models.sha256 is None and "test manifest" not in models.provenance  # not in the manifest
+    w = registry.weights_file("dinov2_vitb14")
+    assert w.urls == ("http://127.0.0.1:9/dl.fbaipublicfiles.com/dinov2/dinov2_vitb14/dinov2_vitb14_pretrain.pth",)
+    manifest.write_text("{not json")
+    with pytest.raises(Geo6DError, match=registry.TEST_HASHES_ENV):
+        registry.dataset_files("lmo")

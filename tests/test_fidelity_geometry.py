@@ -169,3 +169,18 @@ def test_fallback_centre_reference_lands_nearer_the_gt(lmo):
     # reference removes the systematic "too near" placement.
     assert errors["centre"].mean() < 0.85 * errors["surface"].mean()
     assert errors["centre"].max() < 0.25 * max(o.diameter for o in objects.values())
+
+
+def test_consistency_command_writes_the_summary(bop_root, tmp_path, capsys):
+    from geo6dpose.cli import main
+    from geo6dpose.io import read_json
+
+    out = tmp_path / "c.json"
+    assert main(["consistency", "--dataset-root", str(bop_root), "--dataset", "lmo", "--out", str(out),
+                 "--max-instances", "2", "--quiet"]) == 0
+    j = read_json(out)
+    for k in ("iou", "scale_ratio", "centre_offset_px"):
+        assert set(j[k]) >= {"median", "p10", "p90"} and j[k]["n"] == 2
+    assert j["n_instances"] == 2 and j["settings"]["template_distance"] == "scene"
+    assert j["settings"]["scene_distance_mm"] == pytest.approx(923.08, abs=0.01)
+    assert "scene: 2 instances  IoU median" in capsys.readouterr().out

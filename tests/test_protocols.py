@@ -2,6 +2,7 @@
 against BOP's own visible-pixel counts (scene_gt_info px_count_visib), and the size gate."""
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 
@@ -25,15 +26,19 @@ def det(im_id, obj_id, score, scene_id=2) -> Detection:
 DETS = [det(3, 1, 0.4), det(3, 1, 0.9), det(3, 1, 0.7), det(3, 5, 0.5), det(3, 6, 0.51), det(4, 1, 0.99)]
 
 
-def test_cnos_tgt_keeps_the_inst_count_best_detections_per_target():
-    priors = P.cnos_tgt(DETS, [Target(2, 3, 1, 2), Target(2, 3, 5, 1), Target(2, 3, 8, 1)])
+def test_cnos_count_keeps_the_inst_count_best_detections_per_target():
+    priors = P.cnos_count(DETS, [Target(2, 3, 1, 2), Target(2, 3, 5, 1), Target(2, 3, 8, 1)], open_masks=False)
     assert [(p.obj_id, p.score) for p in priors] == [(1, 0.9), (1, 0.7), (5, 0.5)]
-    assert {p.source for p in priors} == {P.SOURCE_CNOS_TGT}
+    assert {p.source for p in priors} == {P.SOURCE_CNOS_COUNT}
     assert priors[0].mask is DETS[1].mask
+    # opened (the default): the one-pixel masks vanish, the selection is the same
+    opened = P.cnos_count(DETS, [Target(2, 3, 1, 2), Target(2, 3, 5, 1), Target(2, 3, 8, 1)])
+    assert [(p.obj_id, p.score) for p in opened] == [(1, 0.9), (1, 0.7), (5, 0.5)]
+    assert not any(p.mask.any() for p in opened)
 
 
 def test_cnos_conf_keeps_scores_strictly_above_half():
-    priors = P.cnos_conf(DETS)
+    priors = P.cnos_conf(DETS, open_masks=False)
     assert [(p.im_id, p.obj_id, p.score) for p in priors] == [(3, 1, 0.9), (3, 1, 0.7), (3, 6, 0.51),
                                                                (4, 1, 0.99)]
     assert [p.obj_id for p in P.cnos_conf(DETS, obj_ids={6})] == [6]
@@ -41,9 +46,13 @@ def test_cnos_conf_keeps_scores_strictly_above_half():
 
 
 def test_cnos_protocols_cannot_receive_ground_truth():
-    # Their only inputs are detections (+ the public target list): no dataset, no GT poses.
-    assert list(inspect.signature(P.cnos_tgt).parameters) == ["detections", "targets"]
-    assert list(inspect.signature(P.cnos_conf).parameters) == ["detections", "min_score", "obj_ids"]
+    # CNOS-count / CNOS-conf: detections (+ the public target list) only, no dataset, no GT.
+    assert list(inspect.signature(P.cnos_count).parameters) == ["detections", "targets", "open_masks"]
+    assert list(inspect.signature(P.cnos_conf).parameters) == ["detections", "min_score", "obj_ids", "open_masks"]
+    # CNOS-tgt: in addition GtOverlap records only (boxes, visible fractions/masks; no poses)
+    assert list(inspect.signature(P.cnos_tgt).parameters) == ["detections", "targets", "gt", "min_iou",
+                                                              "min_visib", "overlap", "open_masks"]
+    assert [f.name for f in dataclasses.fields(P.GtOverlap)] == ["bbox_obj", "visib_fract", "mask_visib"]
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.bop.metrics import mspd, mssd, symmetry_transforms
 from geo6dpose.config import InferenceConfig
 from geo6dpose.inference.estimator import Geo6DPoseEstimator, InstanceInput, ObjectModel
-from geo6dpose.onboarding.onboard import onboard_object
+from geo6dpose.onboarding.onboard import onboard_object, resolve_template_distance
 from geo6dpose.onboarding.templates import model_centre
 from geo6dpose.render import Renderer
 
@@ -29,7 +29,9 @@ def lmo(bop_root):
     with Renderer(cam.width, cam.height) as r:
         oids = sorted(gts)
         coords = r.render([meshes[o] for o in oids], np.stack([gts[o].T_cam_from_obj for o in oids]), cam.K, **FLAT).rgb
-    backbone, cfg = OracleBackbone(), oracle_onboarding(alpha=60.0)
+    # the default geometry: templates at LM-O's typical depth, as onboard_dataset resolves it
+    backbone, cfg = OracleBackbone(), resolve_template_distance(oracle_onboarding(alpha=60.0), ds)
+    assert cfg.scene_distance_mm is not None
     with Renderer(420, 420) as r:
         dbs = {o: onboard_object(meshes[o], o, ds.models_info[o].diameter, cam, cfg, backbone, r, progress=False)
                for o in oids}

@@ -2,7 +2,8 @@
 
 Layout, relative to ``datasets_root/name``::
 
-    models/obj_{obj_id:06d}.ply, models/models_info.json      (models_eval/ likewise, if present)
+    models/obj_{obj_id:06d}.ply, models/models_info.json      (T-LESS: models_cad/; models_eval/
+                                                               likewise, if present)
     {split}[_{split_type}]/{scene_id:06d}/scene_camera.json    cam_K (row-major 3x3), depth_scale
                                          /scene_gt.json        cam_R_m2c (row-major), cam_t_m2c (mm)
                                          /scene_gt_info.json   bbox_visib, visib_fract, ...
@@ -11,8 +12,15 @@ Layout, relative to ``datasets_root/name``::
                                          /mask_visib/{im_id:06d}_{gt_index:06d}.png
     test_targets_bop19.json
 
+Model folders are resolved per dataset as bop_toolkit's ``dataset_params.get_model_params`` does
+(``models`` + ``_<model_type>``; T-LESS defaults to ``models_cad``) by :func:`models_dir`, the one
+function behind onboarding, rendering, ``models_info`` and evaluation (bop_toolkit's error scripts
+use ``model_type="eval"``: ``models_eval`` for the errors and their ``models_info``, when present).
+
 Everything is read lazily and once: per-scene JSON files are parsed on first use and cached.
 Nothing but :meth:`BopDataset.gt` requires ground truth (HB and ITODD test splits have none).
+A dataset folder missing a part (models folder, ``test_targets_bop19.json``, the test split) raises
+a one-line :class:`DataError` naming the file and the command that fetches it.
 """
 from __future__ import annotations
 
@@ -37,6 +45,8 @@ class DatasetSpec:
         modality: ``rgb`` or ``gray`` (the image folder name).
         image_ext: extension tried first for images (others in ``IMAGE_EXTS`` are accepted too).
         depth_ext: extension tried first for depth maps.
+        models: folder of the models used for onboarding and rendering (bop_toolkit's default
+            model type: ``models``, T-LESS ``models_cad``).
         eval_models: folder of the evaluation models; falls back to ``models`` when absent.
         vsd_delta: VSD misalignment tolerance delta (mm).
         image_size: (width, height) of the test images, or None when unknown.
@@ -46,6 +56,7 @@ class DatasetSpec:
     modality: str = "rgb"
     image_ext: str = ".png"
     depth_ext: str = ".png"
+    models: str = "models"
     eval_models: str = "models_eval"
     vsd_delta: float = 15.0
     image_size: tuple[int, int] | None = None
@@ -54,7 +65,7 @@ class DatasetSpec:
 
 DATASET_SPECS: dict[str, DatasetSpec] = {
     "lmo": DatasetSpec(image_size=(640, 480)),
-    "tless": DatasetSpec(image_size=(720, 540), split_type="primesense"),
+    "tless": DatasetSpec(image_size=(720, 540), split_type="primesense", models="models_cad"),
     "tudl": DatasetSpec(image_size=(640, 480)),
     "icbin": DatasetSpec(image_size=(640, 480)),
     "itodd": DatasetSpec(modality="gray", image_ext=".tif", depth_ext=".tif", vsd_delta=5.0,
@@ -67,6 +78,39 @@ DATASET_SPECS: dict[str, DatasetSpec] = {
 def dataset_spec(name: str) -> DatasetSpec:
     """The spec of a BOP core dataset; any other name (synthetic sets) gets the default spec."""
     return DATASET_SPECS.get(name, DatasetSpec())
+
+
+MODEL_PURPOSES = ("onboarding", "eval")
+
+
+def models_dir(dataset_path: str | Path, name: str, purpose: str = "onboarding") -> Path:
+    """The model folder of dataset ``name`` (at ``dataset_path``) for ``purpose``.
+
+    bop_toolkit (``dataset_params.get_model_params``): the folder is ``models`` + ``_<type>``, the
+    type defaulting to ``cad`` for T-LESS and to none (``models``) elsewhere; its error scripts
+    pass ``model_type="eval"``. So ``onboarding`` (templates, rendering, GT masks) gives
+    ``models`` (T-LESS ``models_cad``), and ``eval`` (errors, ``models_info``) gives
+    ``models_eval`` when the dataset has it, else the onboarding folder. A T-LESS folder without
+    ``models_cad/`` but with ``models/`` (a hand-made copy; BOP's archive has no ``models/``) reads
+    ``models/``.
+    """
+    if purpose not in MODEL_PURPOSES:
+        raise ConfigError(f"model folder purpose {purpose!r}: choose from {list(MODEL_PURPOSES)}")
+    spec = dataset_spec(name)
+    base = Path(dataset_path) / spec.models
+    if not base.is_dir() and (Path(dataset_path) / "models").is_dir():
+        base = Path(dataset_path) / "models"  # hand-made copies of T-LESS with a plain models/
+    if purpose == "eval":
+        p = Path(dataset_path) / spec.eval_models
+        return p if p.is_dir() else base
+    return base
+
+
+def fetch_hint(name: str) -> str:
+    """What to run to get (the missing part of) dataset ``name``."""
+    if name in DATASET_SPECS:
+        return f"fetch it with: make data DATASETS={name}"
+    return "not a BOP core dataset: regenerate or re-copy the folder"
 
 
 @dataclass(frozen=True)
@@ -100,6 +144,8 @@ class GTInstance:
         gt_index: position in the image's ``scene_gt`` list (names the mask files).
         visib_fract: visible fraction of the object, None without ``scene_gt_info``.
         bbox_visib: (x, y, w, h) of the visible part, None without ``scene_gt_info``.
+        bbox_obj: (x, y, w, h) amodal box (projection of the whole object, may extend past the
+            image), None without ``scene_gt_info``.
     """
 
     obj_id: int
@@ -107,6 +153,7 @@ class GTInstance:
     gt_index: int
     visib_fract: float | None
     bbox_visib: tuple[int, int, int, int] | None
+    bbox_obj: tuple[int, int, int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -199,11 +246,14 @@ class BopDataset:
         self.spec = dataset_spec(name)
         if not self.path.is_dir():
             known = ", ".join(sorted(DATASET_SPECS))
-            raise ConfigError(f"dataset '{name}' not found at {self.path} (BOP datasets: {known})")
+            raise ConfigError(f"dataset '{name}' not found at {self.path} (BOP datasets: {known}); "
+                              f"{fetch_hint(name)}")
         typed = self.path / f"{split}_{self.spec.split_type}" if self.spec.split_type else None
         self.split_path = typed if typed is not None and typed.is_dir() else self.path / split
         if not self.split_path.is_dir():
-            raise DataError(self.split_path, f"split '{split}' of dataset '{name}' not found")
+            shown = typed if typed is not None and split == "test" else self.split_path
+            raise DataError(shown, f"split '{split}' of dataset '{name}' not found (folder missing); "
+                                   f"{fetch_hint(name)}")
         self._json: dict[Path, object] = {}
         self._models: dict[int, Mesh] = {}
         self._eval_points: dict[int, np.ndarray] = {}
@@ -216,18 +266,26 @@ class BopDataset:
 
     @property
     def models_path(self) -> Path:
-        return self.path / "models"
+        """Models for onboarding and rendering (:func:`models_dir`: T-LESS ``models_cad``)."""
+        return models_dir(self.path, self.name, "onboarding")
 
     @property
     def eval_models_path(self) -> Path:
-        """``models_eval`` when the dataset has it, else ``models`` (bop_toolkit's choice)."""
-        p = self.path / self.spec.eval_models
-        return p if p.is_dir() else self.models_path
+        """``models_eval`` when the dataset has it, else :attr:`models_path` (bop_toolkit's choice)."""
+        return models_dir(self.path, self.name, "eval")
+
+    def _require_part(self, path: Path, what: str) -> None:
+        """A one-line DataError naming the missing file/folder and how to fetch it."""
+        if not path.exists():
+            raise DataError(path, f"{what} of dataset '{self.name}' not found; {fetch_hint(self.name)}")
 
     @property
     def models_info(self) -> dict[int, ModelInfo]:
         if self._models_info is None:
+            if not self.eval_models_path.is_dir():
+                self._require_part(self.models_path, "models folder")
             path = self.eval_models_path / "models_info.json"
+            self._require_part(path, "models_info.json (field 'diameter' and the symmetries)")
             raw = _int_keys(read_json(path), path)
             self._models_info = {k: _parse_model_info(k, v, path) for k, v in sorted(raw.items())}
         return self._models_info
@@ -243,10 +301,12 @@ class BopDataset:
         return int(obj_id)
 
     def model(self, obj_id: int) -> Mesh:
-        """The CAD model (mm) of ``obj_id`` from ``models/`` (cached)."""
+        """The CAD model (mm) of ``obj_id`` from :attr:`models_path` (cached)."""
         obj_id = self._check_obj(obj_id)
         if obj_id not in self._models:
-            self._models[obj_id] = load_ply(self.models_path / f"obj_{obj_id:06d}.ply")
+            path = self.models_path / f"obj_{obj_id:06d}.ply"
+            self._require_part(path, f"model of object {obj_id}")
+            self._models[obj_id] = load_ply(path)
         return self._models[obj_id]
 
     def model_eval_points(self, obj_id: int) -> np.ndarray:
@@ -441,23 +501,28 @@ class BopDataset:
             T = np.eye(4)
             T[:3, :3] = R.reshape(3, 3)
             T[:3, 3] = t
-            visib = bbox = None
+            visib = bbox = bbox_obj = None
             if infos is not None:
                 visib = infos[i].get("visib_fract")
                 visib = None if visib is None else float(_floats(visib, 1, info_path, f"{where} visib_fract")[0])
                 b = infos[i].get("bbox_visib")
                 bbox = None if b is None else tuple(int(x) for x in _floats(b, 4, info_path, f"{where} bbox_visib"))
+                b = infos[i].get("bbox_obj")
+                bbox_obj = None if b is None else tuple(int(x) for x in _floats(b, 4, info_path, f"{where} bbox_obj"))
             obj_id = require(e, "obj_id", path, where)
             if not isinstance(obj_id, int) or isinstance(obj_id, bool):
                 raise DataError(path, f"{where}: obj_id must be an integer, got {obj_id!r:.40}")
-            out.append(GTInstance(obj_id, T, i, visib, bbox))
+            out.append(GTInstance(obj_id, T, i, visib, bbox, bbox_obj))
         return out
 
     # ---- targets -----------------------------------------------------------------------------
 
     def targets(self, path: str | Path | None = None) -> list[Target]:
         """BOP'19 targets (default ``datasets_root/name/test_targets_bop19.json``)."""
-        path = Path(path) if path is not None else self.path / "test_targets_bop19.json"
+        if path is None:
+            path = self.path / "test_targets_bop19.json"
+            self._require_part(path, "target list (fields scene_id, im_id, obj_id, inst_count)")
+        path = Path(path)
         raw = read_json(path)
         if not isinstance(raw, list):
             raise DataError(path, "expected a JSON list of targets")

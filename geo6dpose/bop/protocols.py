@@ -1,22 +1,47 @@
 """Detection priors of the paper's Table 2: which instance masks pose estimation starts from.
 
-* **CNOS-tgt** (:func:`cnos_tgt`): per BOP target (image, object), the ``inst_count`` CNOS
-  detections of that object with the highest score.
-* **CNOS-conf** (:func:`cnos_conf`): every CNOS detection with score > 0.5; no target list.
+* **CNOS-tgt** (:func:`cnos_tgt`), the paper's protocol for Table 1 (Sec. 4.2: detections
+  "filtered by valid object IDs, expected instance counts, and bounding box overlap with the
+  ground-truth amodal boxes using an IoU threshold", "functionally equivalent to the evaluation
+  code released by FoundPose"). Order of operations as FoundPose's released code
+  (``scripts/infer.py`` and ``utils/infer_pose_util.get_instances_for_pose_estimation``, read in
+  facebookresearch/foundpose): per BOP target (image, object, ``inst_count``)
+
+  1. the target is skipped when no GT instance of its object is visible more than
+     :data:`CNOS_TGT_MIN_VISIB` (FoundPose's ``min_visibility = 0.1``);
+  2. the object's detections in the image are ranked by score and the ``inst_count`` best kept
+     (``num_preds_factor = 1``);
+  3. each mask is opened with a 3x3 rectangle (:func:`open_mask`, FoundPose's
+     ``cv2.MORPH_OPEN`` "to remove isolated pixels");
+  4. a kept detection is dropped when its best IoU with the object's GT instances is below
+     :data:`CNOS_TGT_MIN_IOU` = 0.05 (FoundPose's threshold). The overlap is the paper's: the
+     detection box against the GT **amodal** boxes (``scene_gt_info`` ``bbox_obj``);
+     ``overlap="mask"`` gives FoundPose's literal rule (opened mask against ``mask_visib``).
+
+  **CNOS-tgt uses ground truth by design**: the GT amodal boxes (or visible masks) of the
+  target objects and their visible fractions, nothing else (no poses). They only *remove*
+  detections; every surviving mask and score is CNOS's. On splits without public GT (HB and
+  ITODD test) steps 1 and 4 cannot run and CNOS-tgt is CNOS-count, as in FoundPose's code (its
+  GT check is skipped when an image has no annotation).
+* **CNOS-count** (:func:`cnos_count`): steps 2-3 only (the target list's object ids and
+  instance counts; no GT).
+* **CNOS-conf** (:func:`cnos_conf`): every CNOS detection with score > 0.5 (opened likewise);
+  no target list, no GT.
 * **GT masks** (:func:`gt_masks`): the dataset's ``mask_visib`` of the targets' GT instances, or,
   where a dataset has none (LM-O here), the mask bop_toolkit's ``calc_gt_masks.py`` computes:
   the model rendered alone in its GT pose, kept where it is at most ``delta`` mm behind the
   measured surface or the depth is missing (:func:`geo6dpose.bop.metrics.visib_mask_gt`).
 * optional size gate (:func:`filter_by_size`), see :func:`mask_size_check` for the rule.
 
-No ground truth can reach inference through the CNOS protocols: :func:`cnos_tgt` and
-:func:`cnos_conf` receive only detections (and, for CNOS-tgt, the public target list), never a
-dataset; only :func:`gt_masks` reads GT, and its priors are labelled ``source="gt-..."``.
+No other ground truth can reach inference: :func:`cnos_count` and :func:`cnos_conf` receive only
+detections (and the public target list), never a dataset; :func:`cnos_tgt` receives in addition
+only :class:`GtOverlap` records (boxes, visible masks, visible fractions); only :func:`gt_masks`
+reads GT masks as priors, and they are labelled ``source="gt-..."``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Collection, Iterable
+from typing import Callable, Collection, Iterable, Mapping
 
 import numpy as np
 
@@ -28,8 +53,12 @@ from geo6dpose.camera import CameraIntrinsics
 from geo6dpose.errors import ConfigError, DataError
 
 CNOS_CONF_MIN_SCORE = 0.5
+CNOS_TGT_MIN_IOU = 0.05  # FoundPose scripts/infer.py: "if mask_iou < 0.05: continue"
+CNOS_TGT_MIN_VISIB = 0.1  # FoundPose InferOpts.min_visibility (GT instances visible more than this)
+OPENING_KERNEL_PX = 3  # FoundPose: cv2.MORPH_OPEN with a 3x3 rectangle on every CNOS mask
 SIZE_GATE_MAX_RATIO = 1.5
 SOURCE_CNOS_TGT = "cnos-tgt"
+SOURCE_CNOS_COUNT = "cnos-count"
 SOURCE_CNOS_CONF = "cnos-conf"
 SOURCE_GT_MASK = "gt-mask_visib"  # the dataset's mask_visib file
 SOURCE_GT_RENDERED = "gt-rendered"  # rendered from the GT pose and the measured depth
@@ -43,8 +72,8 @@ class InstancePrior:
         scene_id, im_id, obj_id: image and object.
         mask: (HxW) bool visible mask.
         score: detector confidence (1.0 for GT masks).
-        source: which protocol produced it (``cnos-tgt``, ``cnos-conf``, ``gt-mask_visib``,
-            ``gt-rendered``).
+        source: which protocol produced it (``cnos-tgt``, ``cnos-count``, ``cnos-conf``,
+            ``gt-mask_visib``, ``gt-rendered``).
     """
 
     scene_id: int
@@ -55,8 +84,18 @@ class InstancePrior:
     source: str
 
 
-def _prior(d: Detection, source: str) -> InstancePrior:
-    return InstancePrior(int(d.scene_id), int(d.im_id), int(d.obj_id), d.mask, float(d.score), source)
+def open_mask(mask: np.ndarray) -> np.ndarray:
+    """(HxW) bool morphological opening with a 3x3 rectangle (FoundPose's treatment of CNOS masks:
+    isolated pixels and one-pixel spurs go; shapes wider than 3 px stay as they are)."""
+    import cv2
+
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (OPENING_KERNEL_PX, OPENING_KERNEL_PX))
+    return cv2.morphologyEx(np.asarray(mask, np.uint8), cv2.MORPH_OPEN, kernel).astype(bool)
+
+
+def _prior(d: Detection, source: str, opened: bool = True) -> InstancePrior:
+    mask = open_mask(d.mask) if opened else d.mask
+    return InstancePrior(int(d.scene_id), int(d.im_id), int(d.obj_id), mask, float(d.score), source)
 
 
 def _by_image_and_score(dets: list[Detection]) -> list[Detection]:
@@ -64,33 +103,143 @@ def _by_image_and_score(dets: list[Detection]) -> list[Detection]:
     return sorted(dets, key=lambda d: (d.scene_id, d.im_id, -d.score))
 
 
-def cnos_tgt(detections: Iterable[Detection], targets: Iterable[Target]) -> list[InstancePrior]:
-    """CNOS-tgt: for each target, its object's ``inst_count`` best-scored detections in the image.
-
-    Detections of objects or images without a target are dropped. Priors come target by target
-    (targets' order), best score first; ties keep the detections' order.
-    """
+def _per_target(detections: Iterable[Detection]) -> dict[tuple[int, int, int], list[Detection]]:
     per_key: dict[tuple[int, int, int], list[Detection]] = {}
     for d in detections:
         per_key.setdefault((int(d.scene_id), int(d.im_id), int(d.obj_id)), []).append(d)
+    return per_key
+
+
+def _best_scored(dets: list[Detection], n: int) -> list[Detection]:
+    """The ``n`` best-scored detections (stable: ties keep the file order)."""
+    return sorted(dets, key=lambda d: -d.score)[:n]
+
+
+def cnos_count(detections: Iterable[Detection], targets: Iterable[Target],
+               open_masks: bool = True) -> list[InstancePrior]:
+    """CNOS-count: for each target, its object's ``inst_count`` best-scored detections in the image.
+
+    Detections of objects or images without a target are dropped. Priors come target by target
+    (targets' order), best score first; ties keep the detections' order. ``open_masks``:
+    :func:`open_mask` on each kept mask.
+    """
+    per_key = _per_target(detections)
     out = []
     for t in targets:
-        dets = sorted(per_key.get((t.scene_id, t.im_id, t.obj_id), []), key=lambda d: -d.score)
-        out.extend(_prior(d, SOURCE_CNOS_TGT) for d in dets[: t.inst_count])
+        dets = _best_scored(per_key.get((t.scene_id, t.im_id, t.obj_id), []), t.inst_count)
+        out.extend(_prior(d, SOURCE_CNOS_COUNT, open_masks) for d in dets)
     return out
 
 
+@dataclass(frozen=True)
+class GtOverlap:
+    """What CNOS-tgt may see of one GT instance: where it is, not its pose.
+
+    Attributes:
+        bbox_obj: (4,) amodal box (x, y, w, h), px (``scene_gt_info`` ``bbox_obj``).
+        visib_fract: visible fraction (None when unknown: treated as visible).
+        mask_visib: (HxW) bool visible mask, only for ``overlap="mask"`` (else None).
+    """
+
+    bbox_obj: np.ndarray
+    visib_fract: float | None
+    mask_visib: np.ndarray | None = None
+
+
+def box_iou_xywh(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (x, y, w, h) boxes (continuous coordinates; empty union -> 0)."""
+    ax0, ay0, aw, ah = (float(v) for v in a)
+    bx0, by0, bw, bh = (float(v) for v in b)
+    iw = max(0.0, min(ax0 + aw, bx0 + bw) - max(ax0, bx0))
+    ih = max(0.0, min(ay0 + ah, by0 + bh) - max(ay0, by0))
+    inter = iw * ih
+    union = max(aw, 0.0) * max(ah, 0.0) + max(bw, 0.0) * max(bh, 0.0) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (HxW) bool masks (empty union -> 0, as FoundPose's ``eval_errors.mask_iou``)."""
+    union = int(np.logical_or(a, b).sum())
+    return int(np.logical_and(a, b).sum()) / union if union else 0.0
+
+
+def cnos_tgt(detections: Iterable[Detection], targets: Iterable[Target],
+             gt: Mapping[tuple[int, int], Mapping[int, list[GtOverlap]]] | None,
+             min_iou: float = CNOS_TGT_MIN_IOU, min_visib: float = CNOS_TGT_MIN_VISIB,
+             overlap: str = "box", open_masks: bool = True) -> list[InstancePrior]:
+    """CNOS-tgt, the paper's filter (module docstring: steps 1-4, FoundPose's order).
+
+    Args:
+        gt: ``(scene_id, im_id) -> {obj_id: [GtOverlap]}`` for the target images that have GT;
+            images absent from it (or ``gt=None``: a split without public GT) get CNOS-count.
+        min_iou: a detection whose best IoU is below this is dropped.
+        min_visib: GT instances visible at most this much do not count (step 1).
+        overlap: ``box`` (detection box vs GT amodal box, the paper) or ``mask`` (opened
+            detection mask vs GT visible mask, FoundPose's code).
+
+    Priors come target by target, best score first; their ``source`` is ``cnos-tgt``.
+    """
+    if overlap not in ("box", "mask"):
+        raise ConfigError(f"cnos-tgt overlap must be 'box' or 'mask', got {overlap!r}")
+    per_key = _per_target(detections)
+    gt = gt or {}
+    out = []
+    for t in targets:
+        dets = _best_scored(per_key.get((t.scene_id, t.im_id, t.obj_id), []), t.inst_count)
+        if (t.scene_id, t.im_id) not in gt:  # no public GT: count-only
+            out.extend(_prior(d, SOURCE_CNOS_TGT, open_masks) for d in dets)
+            continue
+        refs = [g for g in gt[(t.scene_id, t.im_id)].get(t.obj_id, [])
+                if g.visib_fract is None or g.visib_fract > min_visib]
+        if not refs:
+            continue  # step 1: FoundPose skips the target
+        for d in dets:
+            p = _prior(d, SOURCE_CNOS_TGT, open_masks)
+            if overlap == "box":
+                best = max(box_iou_xywh(d.bbox_xywh, g.bbox_obj) for g in refs)
+            else:
+                if any(g.mask_visib is None for g in refs):
+                    raise ConfigError("cnos-tgt overlap='mask' needs the GT visible masks (mask_visib)")
+                best = max(mask_iou(p.mask, g.mask_visib) for g in refs)
+            if best >= min_iou:
+                out.append(p)
+    return out
+
+
+def gt_overlaps(dataset: BopDataset, targets: Iterable[Target], with_masks: bool = False
+                ) -> dict[tuple[int, int], dict[int, list[GtOverlap]]] | None:
+    """The :class:`GtOverlap` records CNOS-tgt needs for ``targets``' images, keyed by image (images
+    of scenes without ``scene_gt.json`` are left out; None: no GT at all, e.g. HB / ITODD test). Needs ``scene_gt_info.json``: ``bbox_obj``, or, in files
+    that lack it, ``bbox_visib`` (the visible part's box, contained in the amodal one)."""
+    out: dict[tuple[int, int], dict[int, list[GtOverlap]]] = {}
+    for scene_id, im_id in sorted({(t.scene_id, t.im_id) for t in targets}):
+        if not (dataset.split_path / f"{scene_id:06d}" / "scene_gt.json").is_file():
+            continue  # a scene without public GT: its images get CNOS-count
+        per_obj = out.setdefault((scene_id, im_id), {})
+        for g in dataset.gt(scene_id, im_id):
+            box = g.bbox_obj if g.bbox_obj is not None else g.bbox_visib
+            if box is None:
+                raise DataError(dataset.split_path / f"{scene_id:06d}" / "scene_gt_info.json",
+                                f"image {im_id}: no 'bbox_obj' (GT amodal box) for instance {g.gt_index}; "
+                                f"cnos-tgt needs it (file missing or incomplete)")
+            mask = dataset.mask_visib(scene_id, im_id, g.gt_index) if with_masks else None
+            per_obj.setdefault(g.obj_id, []).append(
+                GtOverlap(np.asarray(box, np.float64), g.visib_fract, mask))
+    return out or None
+
+
 def cnos_conf(detections: Iterable[Detection], min_score: float = CNOS_CONF_MIN_SCORE,
-              obj_ids: Collection[int] | None = None) -> list[InstancePrior]:
+              obj_ids: Collection[int] | None = None, open_masks: bool = True) -> list[InstancePrior]:
     """CNOS-conf: every detection with ``score > min_score`` (no target list).
 
     Args:
         obj_ids: if given, drop detections of other object ids (the dataset's objects; no GT).
+        open_masks: :func:`open_mask` on each kept mask (as for the other CNOS protocols).
 
     Priors come image by image, best score first.
     """
     keep = [d for d in detections if d.score > min_score and (obj_ids is None or d.obj_id in obj_ids)]
-    return [_prior(d, SOURCE_CNOS_CONF) for d in _by_image_and_score(keep)]
+    return [_prior(d, SOURCE_CNOS_CONF, open_masks) for d in _by_image_and_score(keep)]
 
 
 def gt_masks(dataset: BopDataset, targets: Iterable[Target] | None = None,
@@ -223,7 +372,13 @@ def filter_by_size(priors: Iterable[InstancePrior],
     return out
 
 
-PROTOCOLS = ("cnos-tgt", "cnos-conf", "gt")
+PROTOCOLS = ("cnos-tgt", "cnos-count", "cnos-conf", "gt")
+PROTOCOL_TITLES = {
+    "cnos-tgt": "CNOS-tgt (paper's filter: targets + GT amodal-box IoU >= 0.05)",
+    "cnos-count": "CNOS-count (targets' object ids and instance counts only)",
+    "cnos-conf": "CNOS-conf (CNOS score > 0.5, no targets)",
+    "gt": "GT masks (BOP targets' visible masks)",
+}
 
 
 def build_priors(dataset: BopDataset, protocol: str, *, detections_path=None,
@@ -231,9 +386,11 @@ def build_priors(dataset: BopDataset, protocol: str, *, detections_path=None,
                  ) -> dict[tuple[int, int], list[InstancePrior]]:
     """The priors of one protocol, grouped by image: ``{(scene_id, im_id): [InstancePrior]}``.
 
-    ``gt`` reads the dataset's GT; the CNOS protocols read only ``detections_path`` (a CNOS JSON)
-    and, for ``cnos-tgt``, the public target list. ``targets`` also restricts which images are
-    processed (default: the dataset's ``test_targets_bop19.json``).
+    ``gt`` reads the dataset's GT masks; the CNOS protocols read ``detections_path`` (a CNOS
+    JSON), ``cnos-count`` and ``cnos-tgt`` the public target list, and ``cnos-tgt`` also the GT
+    amodal boxes and visible fractions (:func:`gt_overlaps`; none on splits without GT).
+    ``targets`` also restricts which images are processed (default: the dataset's
+    ``test_targets_bop19.json``).
     """
     from geo6dpose.bop.detections import load_cnos_detections
 
@@ -247,8 +404,12 @@ def build_priors(dataset: BopDataset, protocol: str, *, detections_path=None,
         if detections_path is None:
             raise ConfigError(f"protocol {protocol} needs a CNOS detections JSON")
         dets = load_cnos_detections(detections_path, images=images, obj_ids=dataset.obj_ids)
-        priors = (cnos_tgt(dets, targets) if protocol == "cnos-tgt"
-                  else cnos_conf(dets, obj_ids=set(dataset.obj_ids)))
+        if protocol == "cnos-tgt":
+            priors = cnos_tgt(dets, targets, gt_overlaps(dataset, targets))
+        elif protocol == "cnos-count":
+            priors = cnos_count(dets, targets)
+        else:
+            priors = cnos_conf(dets, obj_ids=set(dataset.obj_ids))
     if size_gate:
         diameters = {o: i.diameter for o, i in dataset.models_info.items()}
         priors = filter_by_size(priors, dataset.depth, dataset.camera, diameters)

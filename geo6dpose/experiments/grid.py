@@ -9,9 +9,11 @@ versions, hardware, timings). A run that cannot be done here is recorded with th
 
 Subsets (``GEO6D_SUBSET``):
 
-* ``tiny`` -- what CI has: the real LM-O image 3 (GT masks: no CNOS detections exist for it
-  here) and a synthetic BOP scene set of the project's procedural objects with simulated
-  CNOS-format detections (GT masks with noise and false positives, labelled as simulated).
+* ``tiny`` -- what CI has: the real LM-O image 3 (real RGB-D; GT masks: no CNOS detections exist
+  for it here), a fixed selection of LM-O *real RGB, rendered depth* images
+  (:data:`TINY_LMO_RGB_SELECTION`, :mod:`geo6dpose.lmo_rgb`; the ablations run on it), and a
+  synthetic BOP scene set of the project's procedural objects with simulated CNOS-format
+  detections (GT masks with noise and false positives, labelled as simulated).
 * ``full`` -- the BOP datasets under ``$GEO6D_DATASETS`` with the official CNOS detections
   (``make data``).
 
@@ -25,9 +27,10 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from geo6dpose.bop.dataset import models_dir
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, config_hash, to_dict
 from geo6dpose.errors import ConfigError
-from geo6dpose.experiments import paper
+from geo6dpose.experiments import labels, paper
 from geo6dpose.io import read_json, write_json
 from geo6dpose.onboarding.views import num_views
 from geo6dpose.paths import templates_cache
@@ -39,7 +42,14 @@ SYNTHETIC = "synth"
 TINY_MAX_TEMPLATES = 1000  # CI budget: onboarding costs ~0.1-0.2 s per template per object on 2 cores
 TINY_ABLATION_OBJECTS = (9,)  # LM-O duck (visib 0.96): one onboarding per density fits CI
 SYNTHETIC_SCENES = {"n_scenes": 2, "images_per_scene": 2, "seed": 0}  # the tiny grid's synthetic set
+LMO_RGB = "lmo-rgb"  # the tiny grid's key of LM-O real RGB, rendered depth (geo6dpose.lmo_rgb)
+# Its fixed selection: every 5th of the 100 real images in id order, from the 2nd (image 3, with
+# real depth, is the "lmo" row of its own), 15 images: 112 BOP'19 targets, 14 of the duck (the
+# ablations' object). Sized for CI: each all-object run estimates 112 instances.
+TINY_LMO_RGB_SELECTION = {"start": 1, "step": 5, "count": 15}
 ICP_ROW = "Geo6DPose + ICP (ours)"  # Table 1's row with the ICP refiner (no paper value)
+# Table 2's rows: the paper's three protocols plus CNOS-count (today's count-only filter, not in the paper)
+TABLE2_PROTOCOLS = ("cnos-conf", "cnos-tgt", "cnos-count", "gt")
 
 
 @dataclass(frozen=True)
@@ -81,6 +91,7 @@ class RunRecord:
     time_per_image: float | None = None
     n_images: int = 0
     out_dir: Path | None = None
+    n_instances: int = 0  # BOP'19 targets scored (instances the AR averages over)
 
     @property
     def ar(self) -> float | None:
@@ -89,18 +100,20 @@ class RunRecord:
 
 
 def _cfg(backbone: str, layer: int = 9, pca: int | None = 256, alpha: float = 25, delta: float = 60,
-         k: int = 15, selector: str = "wae", dense_k: int | None = None) -> tuple[OnboardingConfig, InferenceConfig]:
-    onb = OnboardingConfig(backbone=BackboneConfig(name=backbone, layer=layer), alpha_deg=float(alpha), delta_deg=float(delta),
-                           pca_dim=pca)
+         k: int = 15, selector: str = "wae", dense_k: int | None = None,
+         final_norm: bool = False) -> tuple[OnboardingConfig, InferenceConfig]:
+    onb = OnboardingConfig(backbone=BackboneConfig(name=backbone, layer=layer, final_norm=final_norm),
+                           alpha_deg=float(alpha), delta_deg=float(delta), pca_dim=pca)
     return onb, InferenceConfig(top_k=k, selector=selector, dense_prefilter_k=dense_k)
 
 
-def _row(backbone, pca, layer=None, alpha=None, delta=None, k=None, selector=None, dense=None) -> str:
+def _row(backbone, pca, layer=None, alpha=None, delta=None, k=None, selector=None, dense=None,
+         final_norm=False) -> str:
     short = {"dinov2_vits14": "DINOv2s", "dinov2_vitb14": "DINOv2b", "dinov3_vits16": "DINOv3s",
              "dinov3_vitb16": "DINOv3b", CLASSICAL: "classical"}[backbone]
     parts = [f"{short}-{pca if pca else 'noPCA'}"]
     if layer is not None:
-        parts.append(f"L{layer}")
+        parts.append(f"L{layer}" + ("+norm (FoundPose: blocks[9]+norm)" if final_norm else ""))
     if alpha is not None:
         parts.append(f"a{alpha:g}d{delta:g}")
     if dense is not None or k is not None:
@@ -122,7 +135,8 @@ def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[R
     main = "gt" if tiny else "cnos-tgt"
     objs = TINY_ABLATION_OBJECTS if tiny else None
     real = [d for d in datasets if d != SYNTHETIC]
-    lmo_like = [d for d in real if d == "lmo"] or real[:1]
+    # ablations: LM-O; in the tiny subset its real-RGB selection (more instances than image 3)
+    lmo_like = [d for d in real if d == LMO_RGB] or [d for d in real if d == "lmo"] or real[:1]
     specs: list[RunSpec] = []
 
     def add(row, d, proto, onb, inf, ar=None, t=None, objects=None):
@@ -133,14 +147,14 @@ def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[R
         for d in real:
             i = paper.DATASETS.index(d) if d in paper.DATASETS else None
             add("Geo6DPose DINOv2b-256 L9 a25d60 k15", d, main, onb, inf,
-                paper.TABLE1["Geo6DPose"]["ar"][i] if i is not None else None, paper.TABLE1["Geo6DPose"]["time"])
+                paper.TABLE1["Geo6DPose"]["ar"][i] if i is not None else None, paper_time_table1(d))
             # not in the paper (its named next step): the same run with ICP after selection
             add(ICP_ROW, d, main, onb, replace(inf, refine="icp"))
     elif table == "2":
         onb, inf = _cfg("dinov2_vitb14")
-        for proto in ("cnos-conf", "cnos-tgt", "gt"):
+        for proto in TABLE2_PROTOCOLS:
             for d in datasets:
-                i = paper.DATASETS.index(d) if d in paper.DATASETS else None
+                i = paper.DATASETS.index(d) if d in paper.DATASETS and proto in paper.TABLE2 else None
                 add(proto, d, proto, onb, inf, paper.TABLE2[proto][i] if i is not None else None)
     elif table == "3":
         seen = set()
@@ -151,6 +165,13 @@ def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[R
             onb, inf = _cfg(b, layer=l, pca=p, alpha=20, delta=60)
             for d in lmo_like:
                 add(_row(b, p, layer=l), d, main, onb, inf, ar, t, objs)
+        # the other read-out of "layer 9": FoundPose's blocks[9] (0-based) + final LayerNorm, i.e.
+        # layer=10, final_norm=True here (no paper value: the paper does not say which it used)
+        for b, p, l, _, _ in paper.TABLE3_LAYER:
+            if l == 9 and b.startswith("dinov2"):
+                onb, inf = _cfg(b, layer=10, pca=p, alpha=20, delta=60, final_norm=True)
+                for d in lmo_like:
+                    add(_row(b, p, layer=10, final_norm=True), d, main, onb, inf, None, None, objs)
     elif table == "4":
         for b, p, a, dl, n, ar, t in paper.TABLE4:
             onb, inf = _cfg(b, pca=p, alpha=a, delta=dl)
@@ -172,6 +193,20 @@ def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[R
     return specs
 
 
+def paper_time_table1(dataset: str) -> float | None:
+    """The paper's time per image of its Table 1 configuration on ``dataset``, where it gives one.
+
+    Table 1's "Time" (0.92 s) is averaged over the 7 datasets; the only per-dataset time of that
+    configuration is LM-O's: Table 6's WAE row (DINOv2-B, PCA 256, 396 templates, top-15: the
+    same 55.2 AR as Table 1's LM-O entry, 0.95 s, CNOS time excluded).
+    """
+    if dataset != "lmo":
+        return None
+    (t,) = [t for b, p, n, k, sel, ar, t in paper.TABLE6
+            if (b, p, n, k, sel) == ("dinov2_vitb14", 256, 396, 15, "wae") and ar == paper.TABLE1["Geo6DPose"]["ar"][0]]
+    return t
+
+
 def with_refiner(spec: RunSpec, refine: str = "icp") -> RunSpec:
     """The same run with a refiner after pose selection (row suffixed `` + ICP``; no paper value)."""
     return replace(spec, row=f"{spec.row} + {refine.upper()}", inference=replace(spec.inference, refine=refine),
@@ -185,7 +220,7 @@ def with_weight_free_standins(specs: list[RunSpec], weights_available) -> list[R
     for s in specs:
         if s.table != "3" and s.backbone != CLASSICAL and not weights_available(s.backbone):
             onb = replace(s.onboarding, backbone=BackboneConfig(name=CLASSICAL, layer=1))
-            out.append(replace(s, row=s.row + " [weight-free stand-in]", onboarding=onb, paper_ar=None,
+            out.append(replace(s, row=labels.standin_row(s.row, s.backbone), onboarding=onb, paper_ar=None,
                                paper_time=None))
     return out
 
@@ -205,7 +240,8 @@ class DataSource:
 
 
 def data_sources(subset: str, results: Path) -> dict[str, DataSource]:
-    """The datasets of ``subset`` that are present (tiny: LM-O image 3 + synthetic)."""
+    """The datasets of ``subset`` that are present (tiny: LM-O image 3, the LM-O real-RGB
+    selection, synthetic)."""
     from geo6dpose.paths import shared_data_root
 
     out = {}
@@ -216,8 +252,10 @@ def data_sources(subset: str, results: Path) -> dict[str, DataSource]:
             if not tpath.is_file():
                 tg = read_json(lmo / "lmo" / "test_targets_bop19.json")
                 write_json(tpath, [t for t in tg if (t["scene_id"], t["im_id"]) == (2, 3)])
-            out["lmo"] = DataSource("lmo", lmo, "LM-O test image 2/3 (real, tiny subset)", tpath, None,
+            out["lmo"] = DataSource("lmo", lmo, "LM-O test image 2/3 (real RGB-D, tiny subset)", tpath, None,
                                     "no CNOS detections for the tiny subset")
+        if (shared_data_root() / "lmo_rgb" / "rgb").is_dir():
+            out[LMO_RGB] = lmo_rgb_source(results)
         synth_root = results / "synthetic"
         from geo6dpose.synthetic import SceneConfig, detections_filename, generate_dataset
 
@@ -231,13 +269,29 @@ def data_sources(subset: str, results: Path) -> dict[str, DataSource]:
 
         root = datasets_root()
         for d in paper.DATASETS:
-            if (root / d / "models").is_dir():
+            if models_dir(root / d, d).is_dir():  # T-LESS ships models_cad/, no models/
                 det = detections_path(root, d)
                 out[d] = DataSource(d, root, f"{paper.DATASET_TITLES[d]} BOP'19 test", None,
                                     det if Path(det).is_file() else None, "CNOS-FastSAM default detections")
     else:
         raise ConfigError(f"GEO6D_SUBSET must be tiny or full, got {subset!r}")
     return out
+
+
+def lmo_rgb_source(results: Path) -> DataSource:
+    """The tiny grid's LM-O *real RGB, rendered depth* selection (built on first use)."""
+    from geo6dpose.lmo_rgb import LABEL, available_images, build_lmo_rgb
+    from geo6dpose.paths import shared_data_root
+
+    sel = TINY_LMO_RGB_SELECTION
+    ids = available_images(shared_data_root())[sel["start"]::sel["step"]][: sel["count"]]
+    root = build_lmo_rgb(shared_data_root(), results / "lmo_rgb", progress=False).parent
+    tpath = results / "tiny_lmo_rgb_targets.json"
+    tg = [t for t in read_json(root / "lmo" / "test_targets_bop19.json") if t["im_id"] in set(ids)]
+    if not tpath.is_file() or read_json(tpath) != tg:
+        write_json(tpath, tg)
+    return DataSource("lmo", root, f"{LABEL}: {len(ids)} images, tiny selection (not LM-O's RGB-D)", tpath, None,
+                      "no CNOS detections for real RGB with rendered depth")
 
 
 def weights_available(backbone: str) -> bool:
@@ -250,9 +304,70 @@ def weights_available(backbone: str) -> bool:
 
 # ---- running ---------------------------------------------------------------------------------
 
+def cached_record(spec: RunSpec, out: Path) -> RunRecord | None:
+    """The record of a finished run from its ``run.json`` (the cache's source of truth), else None."""
+    if not (out / "run.json").is_file():
+        return None
+    r = read_json(out / "run.json")
+    return RunRecord(spec, r["status"], r.get("scores", {}), r.get("time_per_image"), r.get("n_images", 0), out,
+                     r.get("targets", 0))
+
+
+def skip_reason(spec: RunSpec, src: DataSource, subset: str) -> str | None:
+    """Why ``spec`` cannot run here (``"not run: ..."``), or None when it can."""
+    n_views = num_views(spec.onboarding.alpha_deg, spec.onboarding.delta_deg)
+    if subset == "tiny" and n_views > TINY_MAX_TEMPLATES:
+        return (f"not run: N_V = {n_views} templates per object exceeds the tiny subset's CI budget "
+                f"(GEO6D_SUBSET=full runs it)")
+    if not weights_available(spec.backbone):
+        return f"not run: {spec.backbone} weights absent (make weights BACKBONE={spec.backbone})"
+    if spec.protocol.startswith("cnos") and src.detections_path is None:
+        return f"not run: {src.detections_label}"
+    if spec.protocol == "gt" and not split_has_gt(src):
+        return f"not run: the {src.name} test split has no public GT (BOP keeps it), so no GT masks"
+    return None
+
+
+def split_has_gt(src: DataSource) -> bool:
+    """Does the source's test split ship GT (HB and ITODD test do not: only the BOP server scores them)?"""
+    from geo6dpose.bop.dataset import BopDataset
+
+    return BopDataset(src.root, src.name, "test").has_gt
+
+
+NO_GT_SCORE = "no public GT: the CSV is scored by the BOP server"
+
+
+def run_targets(spec: RunSpec, ds, src: DataSource) -> list:
+    """The BOP'19 targets a run evaluates (restricted to ``spec.objects``)."""
+    return [t for t in ds.targets(src.targets_path) if spec.objects is None or t.obj_id in spec.objects]
+
+
+def run_priors(spec: RunSpec, ds, src: DataSource, targets: list) -> dict:
+    """``{(scene_id, im_id): [prior]}`` of ``targets``' images under the run's protocol."""
+    from geo6dpose.bop import protocols
+
+    priors = protocols.build_priors(ds, spec.protocol, detections_path=src.detections_path, targets=targets)
+    if spec.objects is not None:
+        priors = {k: [p for p in v if p.obj_id in spec.objects] for k, v in priors.items()}
+    return priors
+
+
+def finish_run(spec: RunSpec, src: DataSource, out: Path, scores: dict, info: dict, n_targets: int,
+               wall_s: float, **extra) -> RunRecord:
+    """Write ``run.json`` (last, so its presence means the run is complete) and return the record."""
+    rec = RunRecord(spec, "done", scores, info["mean_time_per_image_s"], info["n_images"], out, n_targets)
+    write_json(out / "run.json", {
+        "status": "done", "scores": scores, "time_per_image": rec.time_per_image, "n_images": rec.n_images,
+        "table": spec.table, "row": spec.row, "dataset": spec.dataset, "data": src.label, "protocol": spec.protocol,
+        "objects": spec.objects, "targets": n_targets,
+        "onboarding": to_dict(spec.onboarding), "inference": to_dict(spec.inference),
+        "backbone_weights": info["backbone_weights"], "wall_s": wall_s, **extra, **provenance()})
+    return rec
+
+
 def run(spec: RunSpec, src: DataSource, subset: str, results: Path, log=print) -> RunRecord:
     """Run one spec (or load its cached outputs)."""
-    from geo6dpose.bop import protocols
     from geo6dpose.bop.dataset import BopDataset
     from geo6dpose.bop.results import result_filename
     from geo6dpose.bop.scoring import run_evaluation
@@ -261,49 +376,81 @@ def run(spec: RunSpec, src: DataSource, subset: str, results: Path, log=print) -
 
     key = spec.key(subset)
     out = results / "runs" / key
-    if (out / "run.json").is_file():
-        r = read_json(out / "run.json")
-        return RunRecord(spec, r["status"], r.get("scores", {}), r.get("time_per_image"), r.get("n_images", 0), out)
-    n_views = num_views(spec.onboarding.alpha_deg, spec.onboarding.delta_deg)
-    if subset == "tiny" and n_views > TINY_MAX_TEMPLATES:
-        return RunRecord(spec, f"not run: N_V = {n_views} templates per object exceeds the tiny subset's CI budget "
-                               f"(GEO6D_SUBSET=full runs it)")
-    if not weights_available(spec.backbone):
-        return RunRecord(spec, f"not run: {spec.backbone} weights absent (make weights BACKBONE={spec.backbone})")
-    if spec.protocol.startswith("cnos") and src.detections_path is None:
-        return RunRecord(spec, f"not run: {src.detections_label}")
+    if (rec := cached_record(spec, out)) is not None:
+        return rec
+    if (reason := skip_reason(spec, src, subset)) is not None:
+        return RunRecord(spec, reason)
     t0 = time.perf_counter()
     ds = BopDataset(src.root, src.name, "test")
-    targets = [t for t in ds.targets(src.targets_path) if spec.objects is None or t.obj_id in spec.objects]
+    targets = run_targets(spec, ds, src)
     targets_path = out / "targets.json"
     write_json(targets_path, [vars(t) for t in targets])
-    priors = protocols.build_priors(ds, spec.protocol, detections_path=src.detections_path, targets=targets)
-    if spec.objects is not None:
-        priors = {k: [p for p in v if p.obj_id in spec.objects] for k, v in priors.items()}
+    priors = run_priors(spec, ds, src, targets)
     obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps} & set(ds.obj_ids))
     tdirs = onboard_dataset(ds, obj_ids, spec.onboarding, templates_cache(), progress=False, log=log)
     est = load_estimator(ds, next(iter(tdirs.values())).parent, spec.inference, obj_ids)
     csv = out / result_filename("geo6d" + key, src.name, "test")
     info = estimate_dataset(ds, est, priors, csv, progress=False, log=None,
                             extra_info={"protocol": spec.protocol, "data": src.label})
-    scores = run_evaluation(src.root, src.name, "test", csv, targets_path=targets_path, out_dir=out,
-                            progress=False)
-    rec = RunRecord(spec, "done", scores, info["mean_time_per_image_s"], info["n_images"], out)
-    write_json(out / "run.json", {
-        "status": "done", "scores": scores, "time_per_image": rec.time_per_image, "n_images": rec.n_images,
-        "table": spec.table, "row": spec.row, "dataset": spec.dataset, "data": src.label, "protocol": spec.protocol,
-        "objects": spec.objects, "targets": len(targets),
-        "onboarding": to_dict(spec.onboarding), "inference": to_dict(spec.inference),
-        "backbone_weights": info["backbone_weights"], "wall_s": time.perf_counter() - t0, **provenance()})
-    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {rec.ar:.1f}  {rec.time_per_image:.3f} s/img")
+    scores = {}  # HB / ITODD test: no public GT, the CSV is what the BOP server scores
+    if ds.has_gt:
+        scores = run_evaluation(src.root, src.name, "test", csv, targets_path=targets_path, out_dir=out,
+                                progress=False)
+    rec = finish_run(spec, src, out, scores, info, len(targets), time.perf_counter() - t0)
+    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {_fmt(rec.ar) if ds.has_gt else NO_GT_SCORE}  {rec.time_per_image:.3f} s/img")
     return rec
+
+
+def grid_specs(table: str, subset: str, results: Path, datasets: list[str] | None = None
+               ) -> tuple[list[RunSpec], dict[str, DataSource]]:
+    """The specs of ``table`` (weight-free stand-ins included) and the data sources present.
+
+    ``datasets``: the datasets to plan for (default: those present; the dry-run plan passes all).
+    """
+    srcs = data_sources(subset, results)
+    names = list(srcs) if datasets is None else datasets
+    return at_test_scale(with_weight_free_standins(table_specs(table, names, subset), weights_available)), srcs
+
+
+TEST_SCALE_ENV = "GEO6D_TEST_SCALE"  # test only (tests/test_rehearsal.py): "alpha_deg=A,delta_deg=D,image_size=S"
+_TEST_SCALE_FIELDS = ("alpha_deg", "delta_deg", "image_size")
+
+
+def at_test_scale(specs: list[RunSpec]) -> list[RunSpec]:
+    """``specs`` unchanged, or, when the test-only ``$GEO6D_TEST_SCALE`` is set (the rehearsal of
+    the user's path on test-scale data), with every run's template spacing (``alpha_deg``,
+    ``delta_deg``) and optionally the network input side (``image_size``, a multiple of 14, with
+    the template object size ``object_px`` scaled alike) replaced, so a random-weight ViT-B runs
+    every row on 2 CPU cores: a handful of templates of S x S px instead of hundreds of 420 px.
+    Such rows are labelled ``[test scale: ...]``, lose their paper values (not comparable) and get
+    their own cache keys."""
+    raw = os.environ.get(TEST_SCALE_ENV)
+    if not raw:
+        return specs
+    try:
+        kv = {k.strip(): float(v) for k, v in (item.split("=") for item in raw.split(","))}
+    except ValueError:
+        raise ConfigError(f"{TEST_SCALE_ENV}={raw!r}: expected 'alpha_deg=A,delta_deg=D'") from None
+    if set(kv) - set(_TEST_SCALE_FIELDS):
+        raise ConfigError(f"{TEST_SCALE_ENV}: unknown field(s) {sorted(set(kv) - set(_TEST_SCALE_FIELDS))}; "
+                          f"allowed: {list(_TEST_SCALE_FIELDS)}")
+    size = kv.pop("image_size", None)
+    out = []
+    for s in specs:
+        onb = replace(s.onboarding, **kv)
+        label = f"N_V={num_views(onb.alpha_deg, onb.delta_deg)}"
+        if size is not None and onb.backbone.name != CLASSICAL:
+            scale = size / onb.backbone.image_size
+            onb = replace(onb, backbone=replace(onb.backbone, image_size=int(size)), object_px=onb.object_px * scale)
+            label += f", {int(size)} px"
+        out.append(replace(s, row=f"{s.row} [test scale: {label}]", onboarding=onb, paper_ar=None, paper_time=None))
+    return out
 
 
 def run_table(table: str, subset: str | None = None, results: str | Path = "results", log=print) -> list[RunRecord]:
     subset = subset or os.environ.get("GEO6D_SUBSET", "tiny")
     results = Path(results)
-    srcs = data_sources(subset, results)
-    specs = with_weight_free_standins(table_specs(table, list(srcs), subset), weights_available)
+    specs, srcs = grid_specs(table, subset, results)
     return [run(s, srcs[s.dataset], subset, results, log) for s in specs]
 
 
@@ -319,8 +466,9 @@ def table_rows(records: list[RunRecord]) -> list[dict]:
     for r in records:
         done = r.status == "done"
         rows.append({"row": r.spec.row, "dataset": r.spec.dataset, "protocol": r.spec.protocol,
-                     "backbone": r.spec.backbone, "AR (ours)": _fmt(r.ar) if done else r.status,
+                     "backbone": r.spec.backbone, "AR (ours)": (_fmt(r.ar) if r.scores else NO_GT_SCORE) if done else r.status,
                      "t s/img (ours)": _fmt(r.time_per_image, 3) if done else "", "images": r.n_images if done else "",
+                     "instances": r.n_instances if done else "",
                      "AR (paper)": _fmt(r.spec.paper_ar), "t (paper)": _fmt(r.spec.paper_time, 2)})
     return rows
 
@@ -341,34 +489,64 @@ def render_latex(rows: list[dict], caption: str, label: str) -> str:
             f"{body}\n\\bottomrule\n\\end{{tabular}}\n\\end{{table}}\n")
 
 
+# What each table varies (no claim about data or masks: table_caption adds what was used).
 CAPTIONS = {
-    "1": "Table 1: AR (%) per dataset and time per image, CNOS-tgt protocol",
+    "1": "Table 1: AR (%) per dataset and time per image",
     "2": "Table 2: AR (%) under the detection-prior protocols",
-    "3": "Table 3: feature extractor (backbone, PCA, layer); LM-O, CNOS masks, 618 templates",
-    "4": "Table 4: template density (alpha, delta -> N_V); LM-O, CNOS masks",
-    "5": "Table 5: top-k and dense pre-filter; LM-O, CNOS masks",
-    "6": "Table 6: pose selector (WAE vs max inliers); LM-O, CNOS masks",
+    "3": "Table 3: feature extractor (backbone, PCA, layer), 618 templates",
+    "4": "Table 4: template density (alpha, delta -> N_V)",
+    "5": "Table 5: top-k and dense pre-filter",
+    "6": "Table 6: pose selector (WAE vs max inliers)",
+}
+# The paper's setup of each table (the "paper:" part of the caption).
+PAPER_SETUPS = {
+    "1": "paper: 7 BOP core datasets, CNOS-tgt masks, RTX A4000",
+    "2": "paper: 7 BOP core datasets, CNOS-conf / CNOS-tgt detections and GT masks, RTX A4000",
+    **{t: "paper: LM-O, CNOS masks, RTX A4000" for t in ("3", "4", "5", "6")},
 }
 
 
-def tables_command(out: Path, tables: str = "all", subset: str = "tiny", log=print) -> dict[str, list[RunRecord]]:
-    """``make tables``: run every table's grid and write results/tables/table{N}.{md,tex}."""
+def table_caption(table: str, subset: str, records: list[RunRecord], hardware: str = "") -> str:
+    """Caption of a table's rendering: what it varies, then what our runs used (subset, datasets,
+    objects, masks, backbones: only the runs that were done), then the paper's setup."""
+    done = [r for r in records if r.status == "done"]
+    if done:
+        facts = labels.RunFacts.of({r.spec.backbone for r in done}, {r.spec.protocol for r in done}, subset)
+        objs = sorted({o for r in done for o in (r.spec.objects or ())})
+        data = ", ".join(sorted({r.spec.dataset for r in done})) + (f" (object(s) {objs})" if objs else "")
+        ours = f"ours: {labels.describe_runs(facts)}, on {data}; {len(done)} of {len(records)} runs done"
+    else:
+        ours = f"ours: {subset} subset, none of the {len(records)} runs could be done here"
+    return f"{CAPTIONS[table]} -- {ours}{', ' + hardware if hardware else ''}; {PAPER_SETUPS[table]}"
+
+
+def table_ids(tables: str = "all") -> list[str]:
+    """``"all"`` or ``"2,6"`` -> the table ids."""
+    return list(CAPTIONS) if tables == "all" else [t.strip() for t in tables.split(",")]
+
+
+def write_table(t: str, recs: list[RunRecord], out: Path, subset: str) -> None:
+    """Render one table's records to ``out/tables/table{t}.{md,tex}`` (atomic writes)."""
+    from geo6dpose.io import atomic_write
     from geo6dpose.provenance import hardware
 
-    ids = list(CAPTIONS) if tables == "all" else [t.strip() for t in tables.split(",")]
+    rows = table_rows(recs)
+    hw = hardware()
+    cap = table_caption(t, subset, recs, f"{hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}")
+    with atomic_write(Path(out) / "tables" / f"table{t}.md") as f:
+        f.write(render_markdown(rows, cap))
+    with atomic_write(Path(out) / "tables" / f"table{t}.tex") as f:
+        f.write(render_latex(rows, cap, f"tab:table{t}"))
+
+
+def tables_command(out: Path, tables: str = "all", subset: str = "tiny", log=print) -> dict[str, list[RunRecord]]:
+    """``make tables --serial``: run every table's grid in this process and write
+    results/tables/table{N}.{md,tex} (``geo6dpose.experiments.ray_grid`` runs the same grid on Ray)."""
     done = {}
-    for t in ids:
+    for t in table_ids(tables):
         log(f"Table {t} ({subset} subset)")
         recs = run_table(t, subset, out, log)
-        rows = table_rows(recs)
-        hw = hardware()
-        cap = f"{CAPTIONS[t]} -- ours: {subset} subset, {hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}; paper: RTX A4000"
-        from geo6dpose.io import atomic_write
-
-        with atomic_write(out / "tables" / f"table{t}.md") as f:
-            f.write(render_markdown(rows, cap))
-        with atomic_write(out / "tables" / f"table{t}.tex") as f:
-            f.write(render_latex(rows, cap, f"tab:table{t}"))
+        write_table(t, recs, out, subset)
         done[t] = recs
     log(f"tables written to {out / 'tables'}")
     return done

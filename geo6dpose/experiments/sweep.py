@@ -105,11 +105,15 @@ def pose_problem(T: np.ndarray) -> str | None:
 
 
 def bop_dataset_names(root: Path) -> list[str]:
-    """Folders of ``root`` that look like BOP datasets (``models/models_info.json`` and a test split)."""
+    """Folders of ``root`` that look like BOP datasets (a models folder with ``models_info.json``,
+    as :func:`geo6dpose.bop.dataset.models_dir` resolves it -- T-LESS ships ``models_cad`` -- and a
+    test split)."""
+    from geo6dpose.bop.dataset import models_dir
+
     if not Path(root).is_dir():
         return []
     return sorted(p.name for p in Path(root).iterdir()
-                  if (p / "models" / "models_info.json").is_file() and any(p.glob("test*/0*")))
+                  if (models_dir(p, p.name) / "models_info.json").is_file() and any(p.glob("test*/0*")))
 
 
 def synthetic_roots() -> list[Path]:
@@ -149,6 +153,12 @@ def discover_sources(datasets_root: Path | None = None, synth_roots: list[Path] 
             add(SweepSource(name, shared, f"real {name} ({shared / name})", det if det.is_file() else None,
                             "CNOS-FastSAM detections" if det.is_file() else
                             f"no CNOS detections for {name} here (make data DATASETS={name} fetches them)"))
+        if (shared_data_root() / "lmo_rgb" / "rgb").is_dir():  # the 100 real LM-O RGB images
+            from geo6dpose.lmo_rgb import LABEL, build_lmo_rgb
+
+            root = build_lmo_rgb(shared_data_root(), REPO / "results" / "lmo_rgb", progress=False).parent
+            add(SweepSource("lmo", root, f"{LABEL} ({root / 'lmo'})", None,
+                            "no CNOS detections for real RGB with rendered depth"))
     roots = synthetic_roots() if synth_roots is None else list(synth_roots)
     found = [(r, n) for r in roots for n in bop_dataset_names(r)]
     if not found and generate_synthetic and roots:

@@ -1,0 +1,64 @@
+"""The table pages' paper-vs-ours chart and table, in one place (each page's code is then its
+experiment, not this boilerplate).
+
+:func:`paper_vs_ours` takes the records of ``grid.run_table`` and returns the bar chart (grey: the
+paper's AR; blue: ours), the table (``grid.table_rows`` plus each run's data and the backbone it
+actually used) and the caption (``grid.table_caption``: what the runs used, then the paper's
+setup), so every label on a table page comes from the same honest-label rules
+(:mod:`geo6dpose.experiments.labels`).
+"""
+from __future__ import annotations
+
+from geo6dpose.experiments import grid
+
+
+def backbone_used(record: grid.RunRecord) -> str:
+    """What the run's side file says produced its features: ``"weight-free stand-in: ..."``,
+    ``"real weights: ..."``, or ``"not run"``."""
+    from geo6dpose.io import read_json
+
+    if record.status != "done":
+        return "not run"
+    run_json = record.out_dir / "run.json" if record.out_dir is not None else None
+    weights = read_json(run_json).get("backbone_weights", "") if run_json is not None and run_json.is_file() else ""
+    kind = "weight-free stand-in" if record.spec.backbone == grid.CLASSICAL else "real weights"
+    return f"{kind}: {weights}" if weights else kind
+
+
+def ours_table(records: list[grid.RunRecord], sources: dict) -> "pandas.DataFrame":
+    """One row per record, indexed by its (honest) row label: ours, the paper's, data, backbone."""
+    import pandas as pd
+
+    table = pd.DataFrame(grid.table_rows(records))
+    if table.empty:
+        return table
+    table.insert(2, "data", [sources[r.spec.dataset].label if r.spec.dataset in sources else r.spec.dataset
+                             for r in records])
+    table.insert(4, "backbone used", [backbone_used(r) for r in records])
+    return table.set_index("row")
+
+
+def paper_vs_ours_chart(records: list[grid.RunRecord], subset: str):
+    """Horizontal bars per record: the paper's AR (grey, where it has one) and ours (blue, where
+    the run was done). Returns the matplotlib Figure."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    y = np.arange(len(records))
+    fig, ax = plt.subplots(figsize=(9, 0.42 * len(records) + 1.2))
+    ax.barh(y + 0.2, [r.spec.paper_ar or 0 for r in records], 0.4, color="lightgrey", label="paper")
+    ax.barh(y - 0.2, [r.ar if r.status == "done" else 0 for r in records], 0.4, color="tab:blue",
+            label=f"ours ({subset})")
+    ax.set_yticks(y, [f"{r.spec.row}\n[{r.spec.dataset}, {r.spec.protocol}]" for r in records], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("AR (%)")
+    ax.legend(loc="lower right")
+    ax.grid(axis="x", alpha=0.3)
+    return fig
+
+
+def paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict, subset: str,
+                  hardware: str = ""):
+    """(chart Figure, table DataFrame, caption str) of one paper table's page."""
+    return (paper_vs_ours_chart(records, subset), ours_table(records, sources),
+            grid.table_caption(table, subset, records, hardware))
