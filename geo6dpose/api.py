@@ -213,7 +213,8 @@ class Geo6DPose:
             onboarding: base onboarding options (alpha/delta/backbone/working distance override it).
         """
         from geo6dpose.onboarding.onboard import _file_digest
-        from geo6dpose.own_object import load_mesh, mesh_diameter
+        from geo6dpose.mesh import mesh_diameter
+        from geo6dpose.own_object import load_mesh
 
         if isinstance(mesh, Mesh):
             m, d, source, digest, units = mesh, mesh_diameter(mesh.vertices), mesh.name or "<Mesh>", "in-memory", "mm"

@@ -15,15 +15,26 @@ from typing import Any, Iterator
 from geo6dpose.errors import DataError
 
 
+def _read_umask() -> int:
+    mask = os.umask(0)  # reading the umask means setting it; restore at once (once, at import:
+    os.umask(mask)      # a thread creating a file in between would otherwise get mode 0666)
+    return mask
+
+
+_UMASK = _read_umask()
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "w", **open_kwargs) -> Iterator[Any]:
     """Open a temporary sibling of ``path`` for writing; rename it onto ``path`` on success.
 
-    On any exception the temporary file is removed and ``path`` is left untouched.
+    On any exception the temporary file is removed and ``path`` is left untouched. The file gets
+    the permissions a plain ``open`` would give it (0666 minus the umask), not mkstemp's 0600.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)
     os.close(fd)
     try:
         with open(tmp, mode, **open_kwargs) as f:

@@ -34,15 +34,24 @@ class Mesh:
     @property
     def diameter(self) -> float:
         """Largest distance between two vertices (mm) -- what BOP's models_info calls diameter."""
-        from scipy.spatial import ConvexHull
+        return mesh_diameter(self.vertices)
 
-        v = self.vertices
-        try:
-            hull = v[ConvexHull(v).vertices]
-        except Exception:
-            hull = v
-        d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1))
-        return float(d.max())
+
+def mesh_diameter(vertices: np.ndarray, chunk: int = 2048) -> float:
+    """Largest distance between two vertices ``(Nx3)`` (BOP's diameter), memory-bounded.
+
+    The maximum is attained on the convex hull; the pairwise distances of the hull vertices are
+    taken in chunks of ``chunk`` rows, so a CAD model with a large hull does not need an N^2 array.
+    """
+    from scipy.spatial import ConvexHull
+    from scipy.spatial.distance import cdist
+
+    v = np.asarray(vertices, np.float64)
+    try:
+        hull = v[ConvexHull(v).vertices]
+    except Exception:  # flat or degenerate meshes (qhull refuses them): all vertices
+        hull = v
+    return float(max(cdist(hull[i:i + chunk], hull).max() for i in range(0, len(hull), chunk)))
 
 
 def load_ply(path: str | Path) -> Mesh:

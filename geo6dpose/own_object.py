@@ -17,7 +17,7 @@ import numpy as np
 
 from geo6dpose.errors import ConfigError, DataError
 from geo6dpose.inference.inputs import InputError
-from geo6dpose.mesh import Mesh, load_ply
+from geo6dpose.mesh import Mesh, load_ply, mesh_diameter
 
 #: Millimetres per mesh unit.
 UNITS = {"mm": 1.0, "m": 1000.0}
@@ -37,23 +37,6 @@ def input_error(source, message: str) -> DataError:
 
 
 # ------------------------------------------------------------------------------ mesh
-
-
-def mesh_diameter(vertices: np.ndarray, chunk: int = 2048) -> float:
-    """Largest distance between two vertices ``(Nx3)`` (BOP's diameter), memory-bounded.
-
-    The maximum is attained on the convex hull; the pairwise distances of the hull vertices are
-    taken in chunks of ``chunk`` rows, so a CAD model with a large hull does not need an N^2 array.
-    """
-    from scipy.spatial import ConvexHull
-    from scipy.spatial.distance import cdist
-
-    v = np.asarray(vertices, np.float64)
-    try:
-        hull = v[ConvexHull(v).vertices]
-    except Exception:  # flat or degenerate meshes (qhull refuses them): all vertices
-        hull = v
-    return float(max(cdist(hull[i:i + chunk], hull).max() for i in range(0, len(hull), chunk)))
 
 
 def load_mesh(path: str | Path, units: str) -> tuple[Mesh, float]:

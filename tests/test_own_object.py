@@ -206,7 +206,8 @@ def _box_files(tmp_path: Path, size_mm=(90.0, 60.0, 35.0)) -> tuple[Path, Path]:
 
 
 def test_mesh_formats_and_diameter(tmp_path):
-    from geo6dpose.own_object import load_mesh, mesh_diameter
+    from geo6dpose.mesh import mesh_diameter
+    from geo6dpose.own_object import load_mesh
 
     obj, glb = _box_files(tmp_path)
     expect = float(np.linalg.norm([90.0, 60.0, 35.0]))
