@@ -383,7 +383,7 @@ def _make_dataset(root: Path, name: str, split_dir: str, size_wh, *, gray: bool,
     _write_box_ply(ds / "models" / "obj_000003.ply", (10, 20, 30))
     info = {"3": {"diameter": float(np.sqrt(10 ** 2 + 20 ** 2 + 30 ** 2)), "min_x": -5, "min_y": -10,
                   "min_z": -15, "size_x": 10, "size_y": 20, "size_z": 30,
-                  "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}}
+                  "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 2.5]}]}}  # a point on the axis
     (ds / "models" / "models_info.json").write_text(json.dumps(info))
     eval_vertices = None
     if eval_models:
@@ -445,7 +445,8 @@ def test_tless_like_split_type_size_masks_and_eval_models(tmp_path):
     np.testing.assert_array_equal(ds.model_eval_points(3), made["eval_vertices"])
     assert ds.model(3).vertices.max() == pytest.approx(15.0)  # models/, not models_eval/
     (axis, offset), = ds.models_info[3].symmetries_continuous
-    np.testing.assert_array_equal(axis, [0, 0, 1]) and np.testing.assert_array_equal(offset, 0)
+    np.testing.assert_array_equal(axis, [0, 0, 1])
+    np.testing.assert_array_equal(offset, [0, 0, 2.5])
     gt, = ds.gt(1, 5)
     np.testing.assert_array_equal(gt.T_cam_from_obj,
                                   [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 300], [0, 0, 0, 1]])

@@ -6,7 +6,14 @@ import sys
 import numpy as np
 import pytest
 
+from geo6dpose.bop.dataset import BopDataset
+from geo6dpose.bop.detections import load_cnos_detections
+from geo6dpose.bop.results import read_results_csv
 from geo6dpose.cli import main
+
+# measured on this scene: AR_VSD 0.774, AR_MSSD 0.50, AR_MSPD 0.46 (5 targets); poses rotated by
+# 90 degrees or shifted by a diameter score ~0
+AR_FLOOR = 0.2
 
 
 def run_cli(*args, check=True):
@@ -46,11 +53,28 @@ def test_onboard_estimate_evaluate(synth, tmp_path):
     csv2 = tmp_path / "out" / "geo6dcnos_synth-test.csv"
     run_cli("estimate", "--dataset-root", synth, "--dataset", "synth", "--detections", det, "--protocol", "cnos-conf",
             "--templates", tpl, "--out", csv2)
+    ds = BopDataset(synth, "synth")
+    gt_rows = read_results_csv(csv)
+    # gt protocol: one estimate per target instance, of the target's object
+    want = sorted(o for t in ds.targets() for o in [t.obj_id] * t.inst_count)
+    assert sorted(gt_rows.obj_id.tolist()) == want
+    # cnos-conf: one estimate per detection scored > 0.5, of the detection's object, one time per image
+    dets = [d for d in load_cnos_detections(det) if d.score > 0.5]
+    conf = read_results_csv(csv2)
+    assert len(dets) > 0 and sorted(conf.obj_id.tolist()) == sorted(d.obj_id for d in dets)
+    assert set(zip(conf.scene_id.tolist(), conf.im_id.tolist())) == {(d.scene_id, d.im_id) for d in dets}
+    assert np.all((conf.score > 0) & (conf.score <= 1)) and len(set(conf.time.tolist())) == 1
+    assert json.loads((tmp_path / "out" / "geo6dcnos_synth-test.csv.info.json").read_text())["protocol"] == "cnos-conf"
     run_cli("evaluate", "--dataset-root", synth, "--dataset", "synth", "--result", csv, "--out", tmp_path / "ev")
     scores = json.loads((tmp_path / "ev" / "scores_bop19.json").read_text())
-    assert 0.0 <= scores["bop19_average_recall"] <= 1.0
-    assert set(scores) >= {"bop19_average_recall_vsd", "bop19_average_recall_mssd", "bop19_average_recall_mspd",
-                           "bop19_average_time_per_image"}
+    assert set(scores) == {"bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
+                           "bop19_average_recall_mspd", "bop19_average_time_per_image"}
+    ars = [scores[f"bop19_average_recall_{m}"] for m in ("vsd", "mssd", "mspd")]
+    assert scores["bop19_average_recall"] == pytest.approx(np.mean(ars), abs=1e-12)
+    assert scores["bop19_average_time_per_image"] == pytest.approx(gt_rows.time[0])
+    # the weight-free backbone on exact synthetic depth and GT masks finds about half the poses
+    # (AR_FLOOR); a broken stage (pose, CSV, evaluation plumbing) drops them to ~0
+    assert min(ars) > AR_FLOOR, scores
 
 
 def test_evaluate_gt_file_scores_one(bop_root, shared_data, tmp_path):

@@ -46,12 +46,77 @@ def test_every_notebook_is_in_the_book():
     assert [p.stem for p in NOTEBOOKS if f"notebooks/{p.stem}" not in listed] == []
 
 
+# Appended (in memory only) to the table notebooks: dumps the table they display and where each
+# row's run lives, so the test can hold the table against the run records on disk.
+TABLE_MARK = "GEO6D_TABLE_CHECK="
+TABLE_DUMP = (
+    "import json as _json\n"
+    f"print({TABLE_MARK!r} + _json.dumps({{'rows': table.reset_index().astype(str).to_dict('records'), "
+    "'out_dirs': [str(r.out_dir) if r.status == 'done' and r.out_dir is not None else None for r in records]}))"
+)
+
+
+def is_table_notebook(text: str) -> bool:
+    return "grid.table_rows(records)" in text and 'glue("table' in text
+
+
+def check_table_against_runs(rows: list[dict], out_dirs: list[str | None]) -> int:
+    """Every row of a displayed table shows its run's ``run.json`` (AR, time, images, data), and
+    run.json's scores are the evaluator's own ``scores_bop19.json``. Returns the rows checked."""
+    from geo6dpose.bop.scoring import SCORES_FILENAME
+    from geo6dpose.experiments.grid import NO_GT_SCORE
+    from geo6dpose.io import read_json
+
+    assert len(rows) == len(out_dirs)
+    checked = 0
+    for row, out in zip(rows, out_dirs):
+        if out is None:
+            assert row["AR (ours)"].startswith("not run"), row
+            continue
+        run = read_json(Path(out) / "run.json")
+        assert run["status"] == "done" and (row["dataset"], row["protocol"]) == (run["dataset"], run["protocol"]), row
+        sc = run["scores"]
+        if sc:
+            assert row["AR (ours)"] == f"{100 * sc['bop19_average_recall']:.1f}", (row, sc)
+            assert read_json(Path(out) / SCORES_FILENAME) == sc
+        else:
+            assert row["AR (ours)"] == NO_GT_SCORE, row
+        assert row["t s/img (ours)"] == f"{run['time_per_image']:.3f}" and row["images"] == str(run["n_images"]), row
+        checked += 1
+    return checked
+
+
+def test_table_check_catches_a_table_that_is_not_its_run_record(tmp_path):
+    from geo6dpose.experiments import grid
+    from geo6dpose.io import write_json
+
+    spec = grid.table_specs("6", ["lmo"], "tiny")[0]
+    out = tmp_path / "run"
+    scores = {"bop19_average_recall": 0.4321, "bop19_average_time_per_image": 1.25}
+    write_json(out / "run.json", {"status": "done", "scores": scores, "time_per_image": 1.25, "n_images": 1,
+                                  "dataset": "lmo", "protocol": spec.protocol})
+    write_json(out / "scores_bop19.json", scores)
+    recs = [grid.cached_record(spec, out), grid.RunRecord(spec, "not run: no weights")]
+    rows = [{k: str(v) for k, v in r.items()} for r in grid.table_rows(recs)]
+    assert check_table_against_runs(rows, [str(out), None]) == 1
+    for key, wrong in (("AR (ours)", "43.3"), ("t s/img (ours)", "1.200"), ("images", "2")):
+        with pytest.raises(AssertionError):
+            check_table_against_runs([{**rows[0], key: wrong}, rows[1]], [str(out), None])
+    write_json(out / "scores_bop19.json", {**scores, "bop19_average_recall": 0.5})  # run.json != evaluator
+    with pytest.raises(AssertionError):
+        check_table_against_runs(rows, [str(out), None])
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_executes(path: Path, shared_data):
     import jupytext
     import nbclient
+    import nbformat
 
     nb = jupytext.read(path)
+    table_nb = is_table_notebook(path.read_text())
+    if table_nb:
+        nb.cells.append(nbformat.v4.new_code_cell(TABLE_DUMP))
     client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(path.parent)}})
     with _shared_cache_lock():
@@ -61,3 +126,11 @@ def test_notebook_executes(path: Path, shared_data):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert errors == []
+    if table_nb:
+        import json
+
+        dumps = [ln[len(TABLE_MARK):] for o in nb.cells[-1].get("outputs", []) if o.get("name") == "stdout"
+                 for ln in o["text"].splitlines() if ln.startswith(TABLE_MARK)]
+        assert len(dumps) == 1, nb.cells[-1].get("outputs")
+        d = json.loads(dumps[0])
+        check_table_against_runs(d["rows"], d["out_dirs"])

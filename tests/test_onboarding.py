@@ -10,7 +10,7 @@ from geo6dpose.features.pca import fit_pca
 from geo6dpose.geometry import backproject, invert_transform, transform_points
 from geo6dpose.onboarding.database import TemplateDatabase
 from geo6dpose.onboarding.onboard import onboard_dataset, onboard_object
-from geo6dpose.onboarding.templates import render_templates, template_camera, template_poses
+from geo6dpose.onboarding.templates import model_centre, render_templates, template_camera, template_poses
 from geo6dpose.render import Renderer
 from geo6dpose.synthetic import procedural_objects
 
@@ -32,13 +32,19 @@ def views(box):
         return K_R, list(render_templates(box, poses[::7], K_R, r, supersample=2))
 
 
-def test_object_fits_and_sits_on_the_axis(views):
+def test_object_fits_and_sits_on_the_axis(box, views):
     K_R, vs = views
     for v in vs:
         ys, xs = np.nonzero(v.mask)
         assert xs.min() > 0 and ys.min() > 0 and xs.max() < 419 and ys.max() < 419  # never cropped
-        c = v.T_cam_from_obj[:3, 3]
-        assert np.isclose(c[2], K_R.f_mean * 0 + c[2])
+        # the model's bounding-box centre is on the optical axis at z = f d / d_px ...
+        centre_cam = v.T_cam_from_obj[:3, :3] @ model_centre(box) + v.T_cam_from_obj[:3, 3]
+        np.testing.assert_allclose(centre_cam[:2], 0.0, atol=1e-9)
+        assert centre_cam[2] == pytest.approx(K_R.f_mean * box.diameter / 336.0, rel=1e-12)
+        # ... so it projects to the principal point, and the rendered object is centred around it
+        np.testing.assert_allclose(K_R.K[:2, 2], (419 / 2, 419 / 2))
+        box_centre = np.array([xs.min() + xs.max(), ys.min() + ys.max()]) / 2
+        assert np.all(np.abs(box_centre - 419 / 2) < 0.1 * 336), box_centre
 
 
 def test_template_xyz_lies_on_the_model_surface(box, views):

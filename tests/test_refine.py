@@ -7,6 +7,7 @@
 * the pipeline hook (oracle descriptors): the refine stage is timed and recorded, poses stay good;
 * the real LM-O image 3 with GT masks: perturbed GT poses of the visible objects get closer to GT.
 """
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -27,6 +28,17 @@ from geo6dpose.synthetic import procedural_objects
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
 W, H = 640, 480
 IDENTITY_SYM = np.eye(4)[None]
+
+
+def _open3d():
+    """open3d (the ICP oracle): skips when it is not installed, fails under ``CI=true`` (as the data fixtures)."""
+    try:
+        import open3d
+    except ImportError as e:  # open3d also needs libusb-1.0 (make system-deps)
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"open3d (the ICP oracle) does not import: {e} (CI=true: it must)")
+        pytest.skip(f"open3d does not import: {e}")
+    return open3d
 
 
 def perturb(T: np.ndarray, rng: np.random.Generator, max_deg: float, max_mm: float) -> np.ndarray:
@@ -95,7 +107,7 @@ def _box_cloud(seed=0):
 
 def test_icp_step_equals_open3d_registration_icp():
     """Independent computation: open3d's own ICP loop, same iterations, same kernel."""
-    import open3d as o3d
+    o3d = _open3d()
 
     reg = o3d.pipelines.registration
     tgt, n = _box_cloud(0)

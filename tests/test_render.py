@@ -338,7 +338,7 @@ def test_colour_shader_gives_pyrenders_pixels(shared_data):
                 np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{name}: {field}")
 
 
-def test_framebuffer_cache_across_many_sizes(shared_data):
+def test_framebuffer_cache_across_many_sizes():
     """Renders cycling through more sizes than the framebuffer cache keeps equal fresh renders."""
     ball = sphere(60.0)
     sizes = [(W, H), (2 * W, 2 * H), (W + 8, H), (W, H + 16), (3 * W, 3 * H), (W, H)]

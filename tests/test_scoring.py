@@ -18,6 +18,9 @@ GT_FILE = "gt-pbrreal-rgb-mmodel_lmo-test_lmo.csv"
 # BOP website, CNOS (FastSAM) + MegaPose coarse on LM-O (bop_toolkit's regression values).
 PUBLISHED_AR_MSSD = 0.4941176471
 PUBLISHED_AR_MSPD = 0.6067128028
+# VSD of the MegaPose file on image 3 (8 targets): matched (target, tau, theta) cells, as computed
+# by this evaluator; a regression pin (no published per-image VSD exists), not an oracle.
+VSD_IMAGE3_TP = 391
 
 
 # ---- matching rule -----------------------------------------------------------------------------
@@ -139,8 +142,13 @@ def test_gt_results_score_one_on_all_targets(lmo, gt_results):
 def test_megapose_reproduces_published_mssd_and_mspd(lmo, megapose):
     r = S.evaluate(lmo, megapose, metrics=("mssd", "mspd"))
     assert r.targets_count == 1445
-    assert abs(r.metrics["mssd"].average_recall - PUBLISHED_AR_MSSD) < 1e-3
-    assert abs(r.metrics["mspd"].average_recall - PUBLISHED_AR_MSPD) < 1e-3
+    # exact: the same number of (target, threshold) matches as bop_toolkit. One match more or less
+    # moves AR by 1 / (1445 * 10) = 6.9e-5; the published values carry 10 digits.
+    for m, published in (("mssd", PUBLISHED_AR_MSSD), ("mspd", PUBLISHED_AR_MSPD)):
+        rec = r.metrics[m]
+        n_cells = r.targets_count * rec.tp_counts.size
+        assert int(rec.tp_counts.sum()) == round(published * n_cells), m
+        assert rec.average_recall == pytest.approx(published, abs=1e-10), m
     # the per-object recalls average, weighted by target counts, to the dataset recall
     per_obj = r.metrics["mssd"].object_recalls
     weighted = sum(per_obj[o] * n for o, n in r.object_targets.items()) / r.targets_count
@@ -159,6 +167,11 @@ def test_vsd_runs_on_image_3_for_megapose_in_workers_too(lmo, megapose):
     r1 = S.evaluate(lmo, megapose, targets, metrics=("vsd",), progress=False)
     vsd = r1.metrics["vsd"]
     assert vsd.recalls.shape == (10, 10) and 0 < vsd.average_recall < 1
+    # no published VSD exists for one image: this pins the current value at the recall granularity
+    # (1 / (8 targets * 100 (tau, theta) cells)), so any changed match is caught.
+    np.testing.assert_array_equal(vsd.tp_counts.sum(), VSD_IMAGE3_TP)
+    assert vsd.average_recall == pytest.approx(VSD_IMAGE3_TP / 800, abs=1e-12)
+    np.testing.assert_array_equal(vsd.tp_counts[:, -1], [2, 4, 4, 5, 5, 5, 5, 6, 6, 6])  # theta = 0.5
     # a larger misalignment tolerance or threshold never lowers the recall
     assert np.all(np.diff(vsd.recalls, axis=0) >= 0) and np.all(np.diff(vsd.recalls, axis=1) >= 0)
     r2 = S.evaluate(lmo, megapose, targets, metrics=("vsd",), workers=2, progress=False)

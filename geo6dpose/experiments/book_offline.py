@@ -348,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--page", default=SCREENSHOT_PAGE)
     s.add_argument("--execute", action="store_true", help="execute the notebook (else code cells without outputs)")
     s.add_argument("--timeout", type=float, default=600, help="limit on the page's build (s)")
+    s.add_argument("--size", default="1200x900", help="window WIDTHxHEIGHT px (the top of the page is shot)")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "urls":
@@ -374,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
                 got = rendered_maths(page.read_text(), offline_dom(chromium, page))
                 if got.n_rendered < got.n_formulas or got.raw_tex:
                     raise DataError(page, f"maths not rendered offline: {got}")
-                offline_screenshot(chromium, page, args.out)
+                w, h = (int(x) for x in args.size.lower().split("x"))
+                offline_screenshot(chromium, page, args.out, size=(w, h))
             print(f"wrote {args.out} ({got.n_rendered} of {got.n_formulas} formulas rendered offline)")
     except Geo6DError as e:
         print(f"error: {e}", file=sys.stderr)

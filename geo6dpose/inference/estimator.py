@@ -13,8 +13,8 @@ surface-to-centre offset; box scale when depth is missing) on the ray through th
 centre; the estimate is flagged with the reason.
 
 Confidence (the CSV ``score`` that BOP's top-inst_count selection uses):
-``score = 1 / (1 + WAE / tau)`` with tau = 0.05 d, in (0, 1]; fallback poses get
-``0.001 * template score`` so they rank below every geometric estimate.
+``score = 1 / (1 + WAE / tau)`` with tau = 0.05 d, in (0, 1], floored at 0.002; fallback poses
+get ``0.001 * template score`` (at most 0.001) so they rank below every geometric estimate.
 """
 from __future__ import annotations
 
@@ -38,6 +38,8 @@ from geo6dpose.inference.wae import select_hypothesis, weighted_alignment_error
 from geo6dpose.onboarding.database import TemplateDatabase
 
 STAGES = ("crop", "backbone", "pca", "matching", "ransac", "wae", "refine")
+FALLBACK_SCORE_SCALE = 1e-3  # fallback score = this x the best template's score (<= 1)
+GEOMETRIC_SCORE_FLOOR = 2e-3  # every geometric estimate scores at least this
 
 
 @dataclass(frozen=True)
@@ -279,7 +281,9 @@ class Geo6DPoseEstimator:
                                       mask, K)
             clock("refine", t)
             T_best, w = refinement.T_cam_from_obj, refinement.wae
-        conf = 1.0 / (1.0 + w / tau) if np.isfinite(w) else 1e-6
+        # floored above every fallback's score (<= 1e-3): a geometric estimate always outranks a
+        # fallback in BOP's top-n, even with a huge or undefined WAE (max-inliers selection)
+        conf = max(1.0 / (1.0 + w / tau) if np.isfinite(w) else 0.0, GEOMETRIC_SCORE_FLOOR)
         return PoseResult(inst.obj_id, T_best, conf, None, int(top[best]), n_s, int(valid[best].sum()),
                           int(torch.as_tensor(hyp.n_inliers)[best]), w, inst.det_score, refinement)
 
@@ -312,5 +316,6 @@ class Geo6DPoseEstimator:
             rho = cam.range_mm if cam.range_mm is not None else z_R * cam.K_crop[0, 0] / db.K_R[0, 0]
         R = R_cam_from_crop @ T_tpl[:3, :3]
         t = R_cam_from_crop @ np.array([0.0, 0.0, rho]) - R @ obj.centre
-        return PoseResult(inst.obj_id, make_transform(R, t), 1e-3 * max(tpl_score, 0.0), reason, tpl_index, n_s,
+        return PoseResult(inst.obj_id, make_transform(R, t), FALLBACK_SCORE_SCALE * min(max(tpl_score, 0.0), 1.0),
+                          reason, tpl_index, n_s,
                           det_score=inst.det_score)

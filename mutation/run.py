@@ -1,0 +1,211 @@
+"""Mutation testing of the core kernels with mutmut (``make mutation``; not part of ``make test``).
+
+For each file of ``mutation/targets.toml`` (one at a time: CPU is scarce) this copies the package
+and the tests into ``.cache/mutation/<file>/`` (git-ignored), writes a ``[tool.mutmut]`` block
+there that mutates only that file and selects only its fast tests, runs ``mutmut run`` and stores
+the per-mutant outcome in ``mutation/results/<file>.json``. ``mutation/report.md`` is then rebuilt
+from every stored result plus the explanations of surviving mutants in ``mutation/notes.toml``.
+
+    python mutation/run.py                                   # every file
+    python mutation/run.py --files geo6dpose/inference/wae.py --max-children 1
+    python mutation/run.py --report-only                     # rebuild report.md from results/
+
+mutmut mangles a mutant's name as ``<module>.x_<function>__mutmut_<n>`` (or ``xǁClassǁmethod``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+RESULTS = HERE / "results"
+WORK = REPO / ".cache" / "mutation"
+KILLED = {"killed", "timeout", "segfault", "caught by type check"}  # a test (or the clock) noticed
+# no verdict: not run (interrupted), no test reaches the code, or stopped by a signal mutmut does
+# not map (e.g. SIGTERM from its wall-clock limit on a starved machine)
+UNDECIDED = {"not checked", "suspicious", "check was interrupted by user"}
+
+
+def targets() -> list[dict]:
+    return tomllib.loads((HERE / "targets.toml").read_text())["file"]
+
+
+def slug(path: str) -> str:
+    return path.replace("/", "__").removesuffix(".py")
+
+
+def mutmut_block(path: str, tests: list[str]) -> str:
+    def arr(xs):
+        return "[" + ", ".join(json.dumps(x) for x in xs) + "]"
+
+    return "\n".join([
+        "", "[tool.mutmut]",
+        'source_paths = ["geo6dpose"]',
+        f"only_mutate = {arr([path])}",
+        f"pytest_add_cli_args_test_selection = {arr(tests)}",
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-p", "no:xdist", "-q", "-x"]',
+        # workers fork from the process that ran the tests once, so numba's compiled kernels are
+        # inherited (a fresh interpreter per mutant recompiles them: seconds of CPU, read as
+        # timeouts); single-threaded torch/numba (run_mutmut's env) keeps the fork safe
+        'process_isolation = "fork"',
+        "use_git_change_detection = false",
+        "",
+    ])
+
+
+def prepare(work: Path, path: str, tests: list[str]) -> None:
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    shutil.copytree(REPO / "geo6dpose", work / "geo6dpose", ignore=ignore)
+    shutil.copytree(REPO / "tests", work / "tests", ignore=ignore)
+    text = (REPO / "pyproject.toml").read_text()
+    if "[tool.mutmut]" in text:
+        raise SystemExit("pyproject.toml already has a [tool.mutmut] block: this script writes its own")
+    (work / "pyproject.toml").write_text(text + mutmut_block(path, tests))
+
+
+def run_mutmut(work: Path, max_children: int) -> tuple[int, float]:
+    env = dict(os.environ)
+    # the copied tests resolve ../shared/data from the copy: point them at the real one
+    env.setdefault("GEO6D_SHARED_DATA", str(REPO.parent / "shared" / "data"))
+    env.setdefault("GEO6D_CACHE", str(work / "cache"))
+    for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        env[v] = "1"  # one thread per worker: fork-safe, and --max-children sets the CPU use
+    t0 = time.perf_counter()
+    with open(work / "mutmut.log", "w") as log:
+        rc = subprocess.call([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children)],
+                             cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
+    return rc, time.perf_counter() - t0
+
+
+def collect(work: Path, path: str) -> dict[str, str]:
+    from mutmut.stats import status_by_exit_code
+
+    meta = json.loads((work / "mutants" / (path + ".meta")).read_text())
+    return {k: status_by_exit_code[v] for k, v in sorted(meta["exit_code_by_key"].items())}
+
+
+_DIFFS = """
+import json, sys
+from mutmut.mutation.diff_apply import get_diff_for_mutant
+out = {}
+for name in sys.argv[2:]:
+    d = get_diff_for_mutant(name, path=sys.argv[1])
+    out[name] = "\\n".join(ln for ln in d.splitlines() if ln.startswith(("+", "-")) and not ln.startswith(("+++", "---")))
+print(json.dumps(out))
+"""
+
+
+def diffs(work: Path, path: str, names: list[str]) -> dict[str, str]:
+    """The changed lines of each mutant, from mutmut's own diff (one process for all of them)."""
+    if not names:
+        return {}
+    p = subprocess.run([sys.executable, "-c", _DIFFS, path, *names], cwd=work, capture_output=True, text=True,
+                       check=True)
+    return json.loads(p.stdout)
+
+
+def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
+    path, tests = t["path"], t["tests"]
+    work = WORK / slug(path)
+    if collect_only:  # results of an earlier (e.g. interrupted after the run) mutmut run in work/
+        prev = RESULTS / f"{slug(path)}.json"
+        rc, wall = None, json.loads(prev.read_text())["wall_s"] if prev.exists() else float("nan")
+    else:
+        prepare(work, path, tests)
+        print(f"mutmut: {path} against {' '.join(tests)}", flush=True)
+        rc, wall = run_mutmut(work, max_children)
+    status = collect(work, path)
+    out = {"path": path, "tests": tests, "wall_s": round(wall, 1), "mutmut_exit": rc,
+           "mutmut_version": _mutmut_version(), "status": status,
+           "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED])}
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"{slug(path)}.json").write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
+    n = len(status)
+    k = sum(s in KILLED for s in status.values())
+    print(f"  {k}/{n} killed ({100 * k / max(n, 1):.1f} %) in {wall:.0f} s", flush=True)
+    return out
+
+
+def _mutmut_version() -> str:
+    from importlib.metadata import version
+
+    return version("mutmut")
+
+
+def report() -> str:
+    notes = {}
+    if (HERE / "notes.toml").exists():
+        notes = tomllib.loads((HERE / "notes.toml").read_text()).get("mutant", {})
+    rows, details = [], []
+    for t in targets():
+        f = RESULTS / f"{slug(t['path'])}.json"
+        if not f.exists():
+            rows.append(f"| `{t['path']}` | not run | | | | | | | | {' '.join(t['tests'])} | |")
+            continue
+        r = json.loads(f.read_text())
+        st = r["status"]
+        n = len(st)
+        killed = sum(s in KILLED for s in st.values())
+        undecided = [k for k, s in st.items() if s in UNDECIDED]
+        surv = [k for k, s in st.items() if s not in KILLED and s not in UNDECIDED]
+        explained = [k for k in surv if k in notes]
+        timeouts = sum(s == "timeout" for s in st.values())
+        rows.append(f"| `{r['path']}` | {n} | {killed} ({timeouts} by timeout) | {len(surv)} | {len(explained)} | "
+                    f"{len(undecided)} | {100 * killed / max(n, 1):.1f} % | "
+                    f"{100 * (killed + len(explained)) / max(n, 1):.1f} % | {r['wall_s']:.0f} s | "
+                    f"{' '.join(r['tests'])} | {r.get('note', '')} |")
+        if surv:
+            details.append(f"\n### `{r['path']}`: {len(surv)} surviving\n")
+            for k in surv:
+                why = notes.get(k, "**not explained yet**")
+                details.append(f"- `{k}` ({st[k]}): {why}\n\n  ```diff\n" +
+                               "\n".join("  " + ln for ln in r["survivor_diffs"].get(k, "").splitlines()) +
+                               "\n  ```")
+    head = [
+        "# Mutation testing report", "",
+        "Generated by `make mutation` (`python mutation/run.py`, mutmut "
+        f"{_mutmut_version()}); each file is mutated alone and run against only its fast tests "
+        "(`mutation/targets.toml`). *killed* counts mutants a test failed on, timed out on or "
+        "crashed on; *explained* are survivors shown (`mutation/notes.toml`) to be equivalent to "
+        "the original or out of the tests' reach by design. mutmut does not mutate decorated "
+        "functions, so the numba kernels (`@nb.njit`) are not in these counts.", "",
+        "| file | mutants | killed | survived | explained | undecided | killed % | killed + explained % | wall | tests | note |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    text = "\n".join(head + rows) + "\n" + ("\n## Surviving mutants\n" + "\n".join(details) + "\n" if details else "")
+    (HERE / "report.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--files", nargs="*", default=None, help="paths from targets.toml (default: all)")
+    ap.add_argument("--max-children", type=int, default=2)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--collect-only", action="store_true", help="re-read the results of the last run in .cache/mutation")
+    a = ap.parse_args(argv)
+    if not a.report_only:
+        chosen = [t for t in targets() if a.files is None or t["path"] in a.files]
+        unknown = set(a.files or ()) - {t["path"] for t in chosen}
+        if unknown:
+            raise SystemExit(f"not in mutation/targets.toml: {sorted(unknown)}")
+        for t in chosen:
+            run_file(t, a.max_children, a.collect_only)
+    report()
+    print(f"wrote {HERE / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
