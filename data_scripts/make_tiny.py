@@ -20,14 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 from geo6dpose.errors import DataError, Geo6DError
-from geo6dpose.io import read_json, require
+from geo6dpose.io import atomic_folder, read_json, require
 
 from data_scripts import registry
 
@@ -59,10 +57,8 @@ def make_tiny_dataset(src_root: Path, out_root: Path, name: str, n_images: int =
     if not any(m.name != "models_eval" for m in model_dirs):
         raise DataError(src / "models" / "models_info.json", "file not found (is this a full BOP download?)")
 
-    out_root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}_tiny_", dir=out_root))
-    try:
-        tmp.chmod(0o755)  # mkdtemp makes it 0700; it becomes the dataset folder
+    final = out_root / name
+    with atomic_folder(final) as tmp:
         for models in model_dirs:
             shutil.copytree(models, tmp / models.name)
         _dump(tmp / "test_targets_bop19.json", targets)
@@ -85,13 +81,6 @@ def make_tiny_dataset(src_root: Path, out_root: Path, name: str, n_images: int =
                 dst.mkdir(parents=True, exist_ok=True)
                 for f in found:
                     shutil.copyfile(f, dst / f.name)
-        final = out_root / name
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

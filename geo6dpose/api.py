@@ -18,9 +18,6 @@ Units: millimetres throughout, OpenCV camera frame (x right, y down, z forward);
 """
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -263,33 +260,19 @@ class Geo6DPose:
     def save(self, folder: str | Path) -> Path:
         """Write the onboarded object to ``folder`` atomically (an existing one is replaced only
         once the new one is complete). Returns ``folder``."""
-        from geo6dpose.io import write_json
+        from geo6dpose.io import atomic_folder, write_json
         from geo6dpose.provenance import provenance
         from geo6dpose.synthetic import write_ply
 
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        old = None
-        try:
+        if folder.is_dir() and not (folder / "object.json").is_file() and any(folder.iterdir()):
+            raise DataError(folder, "exists and is not a geo6dpose object database: not overwritten")
+        with atomic_folder(folder) as tmp:
             self.database.save(tmp / f"obj_{OBJ_ID:06d}")
             write_ply(tmp / "model.ply", self.mesh)
             write_json(tmp / "object.json", {**self.info, "backbone": self.backbone.name,
                                              "backbone_weights": self.backbone.weights_label,
                                              "num_templates": self.database.num_templates, **provenance()})
-            if folder.exists():
-                if not (folder / "object.json").is_file() and any(folder.iterdir()):
-                    raise DataError(folder, "exists and is not a geo6dpose object database: not overwritten")
-                old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
-                os.replace(folder, old)
-            os.replace(tmp, folder)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if old is not None and not folder.exists():
-                os.replace(old, folder)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
         return folder
 
     @classmethod

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -44,6 +45,38 @@ def atomic_write(path: str | Path, mode: str = "w", **open_kwargs) -> Iterator[A
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_folder(folder: str | Path) -> Iterator[Path]:
+    """Build a folder in a temporary sibling (yielded) and swap it onto ``folder`` on success.
+
+    An existing ``folder`` is first renamed aside (not deleted in place, which an interrupt could
+    leave half done) and removed once the new one is in place; if anything fails before that, it
+    is renamed back. So ``folder`` is always absent, the old or the new one, never a mix. The new
+    folder gets ``mkdir``'s permissions (0777 minus the umask), not mkdtemp's 0700.
+    """
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    tmp.chmod(0o777 & ~_UMASK)
+    old = None
+    try:
+        yield tmp
+        if folder.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            if folder.exists():  # interrupted before the rename aside: drop the empty placeholder
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(old, folder)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

@@ -28,9 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -39,7 +37,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from geo6dpose.errors import DataError
-from geo6dpose.io import read_json, write_json
+from geo6dpose.io import atomic_folder, read_json, write_json
 from geo6dpose.synthetic import DepthNoise, add_depth_noise
 
 SCENE = 2
@@ -138,10 +136,7 @@ def build_lmo_rgb(shared_root: str | Path, out_root: str | Path, images: list[in
     src = BopDataset(lmo.parent, "lmo", "test")
     meshes = {oid: src.model(oid) for oid in src.obj_ids}
     keep = {str(i) for i in images}
-    out_root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".lmo_rgb_", dir=out_root))
-    try:
-        tmp.chmod(0o755)
+    with atomic_folder(final) as tmp:
         for m in MODEL_DIRS:
             if (lmo / m).is_dir():
                 shutil.copytree(lmo / m, tmp / m)
@@ -181,12 +176,6 @@ def build_lmo_rgb(shared_root: str | Path, out_root: str | Path, images: list[in
             "note": "real LM-O test RGB (unchanged bytes); depth rendered from the GT poses of the annotated "
                     "objects only, with sensor noise; not LM-O's RGB-D, not comparable to the paper's numbers",
         })
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

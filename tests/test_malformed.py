@@ -491,7 +491,9 @@ def test_interrupted_database_save_keeps_the_previous_database(tmp_path, monkeyp
             if where == "moving in" and _n[0] == 2:  # the rename itself fails (e.g. disk full)
                 raise OSError(28, "No space left on device")
             return _real(src, dst)
-        monkeypatch.setattr(dbmod.os, "replace", fake_replace)
+        import geo6dpose.io as io_mod  # where the folder swap lives (atomic_folder)
+
+        monkeypatch.setattr(io_mod.os, "replace", fake_replace)
         calls = [1]
     with pytest.raises((KeyboardInterrupt, OSError)):
         small_database(seed=1).save(folder)

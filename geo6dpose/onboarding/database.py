@@ -18,9 +18,6 @@ Flat storage avoids padding on disk. Inference packs the flat descriptors once p
 """
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,7 +27,7 @@ import torch
 from geo6dpose.errors import DataError
 from geo6dpose.features.pca import PCAProjection
 from geo6dpose.geometry import invert_transform, transform_points
-from geo6dpose.io import read_json, require, write_json
+from geo6dpose.io import atomic_folder, read_json, require, write_json
 
 _ARRAYS = ("descriptors", "points_cam", "patch_index", "offsets", "T_cam_from_obj", "K_R")
 
@@ -128,17 +125,10 @@ class TemplateDatabase:
         return int(sum(np.asarray(a).nbytes for a in arrays))
 
     def save(self, folder: str | Path) -> Path:
-        """Write atomically: a temporary sibling folder renamed onto ``folder``.
-
-        An existing database is first renamed aside (not deleted in place, which an interrupt
-        could leave half done) and removed once the new one is in place; if anything fails before
-        that, it is renamed back. So ``folder`` is always absent, the old or the new database.
-        """
+        """Write atomically (:func:`geo6dpose.io.atomic_folder`): ``folder`` is always absent, the
+        old or the new database, never a half-written one."""
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        old = None
-        try:
+        with atomic_folder(folder) as tmp:
             for name in _ARRAYS:  # allow_pickle=False: an object array is a bug, not data
                 np.save(tmp / f"{name}.npy", np.ascontiguousarray(getattr(self, name)), allow_pickle=False)
             np.save(tmp / "pca_mean.npy", self.pca.mean, allow_pickle=False)
@@ -148,20 +138,6 @@ class TemplateDatabase:
             write_json(tmp / "meta.json", {**self.meta, "obj_id": self.obj_id,
                                            "pca_total_variance": self.pca.total_variance,
                                            "storage_bytes": self.storage_bytes()})
-            if folder.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
-                os.replace(folder, old)
-            os.replace(tmp, folder)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if old is not None:
-                if folder.exists():  # interrupted before the rename aside: drop the empty placeholder
-                    shutil.rmtree(old, ignore_errors=True)
-                else:
-                    os.replace(old, folder)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
         return folder
 
     @classmethod
