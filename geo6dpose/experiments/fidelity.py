@@ -24,6 +24,7 @@ VARIANTS = {
     "+ centre reference": ("scene", "centre", "centre"),
     "+ median patch depth (default)": ("scene", "centre", "median"),
     "paper templates, new crop": ("paper", "centre", "median"),
+    "scene templates + median patch depth": ("scene", "surface", "median"),
 }
 DATA = ("real3", "lmo_rgb", "synth")
 
