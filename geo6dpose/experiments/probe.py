@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geo6dpose.features.patches import foreground_patches
 from geo6dpose.inference import crop as cropping
 from geo6dpose.inference.matching import match_layout, pack_flat, template_scores, top_k_templates
 from geo6dpose.inference.ransac import ransac_kabsch
@@ -71,8 +70,8 @@ def scene_stage(est, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, obj_id: 
     """The estimator's crop, backbone and PCA of one instance: ``(crop camera, desc (N x D_pca)
     unit-norm, use (g*g,) bool patches described, n_s, xyz (g*g x 3) patch points)``, or None for
     an empty mask / no foreground patch."""
-    cfg, bb = est.cfg, est.backbone
-    g, P = bb.grid, bb.patch_size
+    bb = est.backbone
+    g = bb.grid
     db, obj = est.databases[obj_id], est.objects[obj_id]
     mask = np.asarray(mask, bool)
     cam = cropping.crop_camera(K, mask, depth, obj.diameter, est.object_px, bb.input_size,
@@ -81,12 +80,7 @@ def scene_stage(est, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, obj_id: 
         return None
     img = torch.from_numpy(cropping.warp(rgb, cam)[None]).permute(0, 3, 1, 2).to(est.device).float() / 255.0
     feat = bb.extract(img, dtype=est.dtype if est.dtype == torch.bfloat16 else torch.float32)[0]
-    fg = foreground_patches(cropping.warp(mask, cam, nearest=True), g, P)
-    has_depth, xyz = cropping.scene_patch_points(cam, est.uv_crop, mask, depth, K,
-                                                 patch_size=P if cfg.patch_depth == "median" else None)
-    keep = fg & has_depth
-    n_s = int(keep.sum())
-    use = keep if n_s >= cfg.min_scene_points else fg
+    use, n_s, xyz = est.scene_patches(cam, mask, depth, K)
     if not use.any():
         return None
     idx = torch.from_numpy(np.nonzero(use)[0]).to(est.device)

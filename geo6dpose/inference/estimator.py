@@ -212,18 +212,26 @@ class Geo6DPoseEstimator:
             b += 1
         return ImageResult(poses, time.perf_counter() - t_start, clock.t, canon.depth_report)
 
+    def scene_patches(self, cam, mask: np.ndarray, depth, K) -> tuple[np.ndarray, int, np.ndarray]:
+        """The crop's patches to describe: ``(use (g*g,) bool, N_s, xyz (g*g x 3) camera-frame points)``.
+
+        N_s counts the foreground patches with valid depth; when fewer than ``min_scene_points``,
+        ``use`` falls back to all foreground patches, so templates are still ranked for the fallback.
+        """
+        g, P = self.backbone.grid, self.backbone.patch_size
+        fg = foreground_patches(cropping.warp(mask, cam, nearest=True), g, P)
+        has_depth, xyz = cropping.scene_patch_points(cam, self.uv_crop, mask, depth, K,
+                                                     patch_size=P if self.cfg.patch_depth == "median" else None)
+        keep = fg & has_depth
+        n_s = int(keep.sum())
+        return (keep if n_s >= self.cfg.min_scene_points else fg), n_s, xyz
+
     def _estimate_instance(self, inst: InstanceInput, cam, feat: torch.Tensor, depth, K, clock) -> PoseResult:
-        cfg, g, P = self.cfg, self.backbone.grid, self.backbone.patch_size
+        cfg, g = self.cfg, self.backbone.grid
         db, obj = self.databases[inst.obj_id], self.objects[inst.obj_id]
         mask = np.asarray(inst.mask, bool)
         t = time.perf_counter()
-        fg = foreground_patches(cropping.warp(mask, cam, nearest=True), g, P)
-        has_depth, xyz = cropping.scene_patch_points(cam, self.uv_crop, mask, depth, K,
-                                                     patch_size=P if cfg.patch_depth == "median" else None)
-        keep = fg & has_depth
-        n_s = int(keep.sum())
-        # without enough 3D support, still rank templates on the foreground patches for the fallback
-        use = keep if n_s >= cfg.min_scene_points else fg
+        use, n_s, xyz = self.scene_patches(cam, mask, depth, K)
         t = clock("crop", t)
         if not use.any():
             return self._fallback(inst, cam, None, -1, n_s, "no foreground patch in the crop", depth, K)
