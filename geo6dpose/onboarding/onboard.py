@@ -239,7 +239,7 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
         todo.append((oid, folder, model_digest))
     if todo:
         backbone = backbone or load_backbone(cfg.backbone, device=device)
-        where = (f"templates at {cfg.scene_distance_mm:g} mm ({scene_distance(dataset)[1]})"
+        where = (f"templates at {cfg.scene_distance_mm:g} mm (scene rule)"
                  if cfg.template_distance == "scene" and cfg.scene_distance_mm is not None
                  else "templates at z = f d / d_px (paper rule)")
         log(f"onboarding {len(todo)} object(s) of {dataset.name} with {backbone.name} "
