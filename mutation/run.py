@@ -81,6 +81,10 @@ def run_mutmut(work: Path, max_children: int) -> tuple[int, float]:
     env.setdefault("GEO6D_CACHE", str(work / "cache"))
     for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         env[v] = "1"  # one thread per worker: fork-safe, and --max-children sets the CPU use
+    # numba's OpenMP layer raise()s SIGTERM in a child forked after a parallel kernel ran in the
+    # parent ("fork() called from a process already using GNU OpenMP"): every mutant whose tests
+    # passed then died with -15 and read as "suspicious". The workqueue layer is fork-safe.
+    env["NUMBA_THREADING_LAYER"] = "workqueue"
     t0 = time.perf_counter()
     with open(work / "mutmut.log", "w") as log:
         rc = subprocess.call([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children)],
@@ -145,8 +149,8 @@ def _mutmut_version() -> str:
 
 def report() -> str:
     notes = {}
-    if (HERE / "notes.toml").exists():
-        notes = tomllib.loads((HERE / "notes.toml").read_text()).get("mutant", {})
+    for f in sorted(HERE.glob("notes*.toml")):  # notes.toml, plus one notes_<file>.toml per target
+        notes.update(tomllib.loads(f.read_text()).get("mutant", {}))
     rows, details = [], []
     for t in targets():
         f = RESULTS / f"{slug(t['path'])}.json"

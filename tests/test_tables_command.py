@@ -137,3 +137,24 @@ def test_cli_tables_unknown_table_is_one_line(fake_grid, tmp_path, capsys):
     assert main(["tables", "--out", str(tmp_path), "--tables", "7", "--subset", "tiny"]) == 2
     err = capsys.readouterr().err
     assert "unknown table '7'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_run_cache_keys_follow_the_code_that_computes_results(tmp_path, monkeypatch):
+    """A result cached by other library code is not reused; editing a book or label file keeps it."""
+    import shutil
+
+    from geo6dpose import provenance
+
+    pkg = tmp_path / "geo6dpose"
+    shutil.copytree(Path(provenance.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    before = provenance.code_fingerprint(str(pkg))
+    (pkg / "experiments" / "labels.py").write_text("# reworded\n", encoding="utf-8")
+    assert provenance.code_fingerprint.__wrapped__(str(pkg)) == before
+    wae = pkg / "inference" / "wae.py"
+    wae.write_text(wae.read_text() + "\n# changed\n")
+    assert provenance.code_fingerprint.__wrapped__(str(pkg)) != before
+
+    spec = G.table_specs("1", ["lmo"], "tiny")[0]
+    k = spec.key("tiny")
+    monkeypatch.setattr(G, "code_fingerprint", lambda: "other-code")
+    assert spec.key("tiny") != k

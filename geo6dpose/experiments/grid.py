@@ -34,7 +34,7 @@ from geo6dpose.experiments import labels, paper
 from geo6dpose.io import read_json, write_json
 from geo6dpose.onboarding.views import num_views
 from geo6dpose.paths import templates_cache
-from geo6dpose.provenance import provenance
+from geo6dpose.provenance import code_fingerprint, provenance
 
 REPO = Path(__file__).resolve().parents[2]
 CLASSICAL = "classical"
@@ -71,8 +71,9 @@ class RunSpec:
         return self.onboarding.backbone.name
 
     def key(self, subset: str) -> str:
+        """The run-cache key: the config, the data and the code that computes the result."""
         return config_hash({"dataset": self.dataset, "subset": subset, "protocol": self.protocol,
-                            "objects": self.objects,
+                            "objects": self.objects, "code": code_fingerprint(),
                             "onboarding": to_dict(self.onboarding), "inference": _inference_key(self.inference)})
 
 
@@ -516,7 +517,7 @@ def table_caption(table: str, subset: str, records: list[RunRecord], hardware: s
         data = ", ".join(sorted({r.spec.dataset for r in done})) + (f" (object(s) {objs})" if objs else "")
         ours = f"ours: {labels.describe_runs(facts)}, on {data}; {len(done)} of {len(records)} runs done"
     else:
-        ours = f"ours: {subset} subset, none of the {len(records)} runs could be done here"
+        ours = f"ours: {subset} subset, none of the {len(records)} runs could be done here (no backbone ran)"
     return f"{CAPTIONS[table]} -- {ours}{', ' + hardware if hardware else ''}; {PAPER_SETUPS[table]}"
 
 
