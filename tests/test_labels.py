@@ -107,14 +107,28 @@ def test_table1_paper_time_is_per_dataset():
 
 # ---- the notebooks -----------------------------------------------------------------------------
 
+# A figure directive in a Markdown cell ({glue:figure}, {figure}); its first paragraph is the caption.
+_FIGURE_DIRECTIVE = re.compile(r"^(```|:::)\{(?:glue:)?figure\}[^\n]*\n(.*?)^\1", re.M | re.S)
+
+
+def _directive_caption(body: str) -> str:
+    lines = [ln for ln in body.splitlines() if not ln.startswith(":")]  # options (:name: ...)
+    paras = [p for p in re.split(r"\n\s*\n", "\n".join(lines)) if p.strip()]
+    return " ".join(paras[0].split()) if paras else ""
+
+
 def _notebook_texts(path: Path) -> tuple[list[str], list[str]]:
-    """(Markdown paragraphs, figure captions) of a notebook: the text a reader takes as its claims."""
+    """(Markdown paragraphs, figure captions) of a notebook: the text a reader takes as its claims.
+
+    Captions are the code cells' ``mystnb: figure: caption:`` and the captions of the Markdown
+    cells' ``{glue:figure}`` / ``{figure}`` directives (``{glue:text}`` roles left as written)."""
     import jupytext
 
     paragraphs, captions = [], []
     for c in jupytext.read(path).cells:
         if c.cell_type == "markdown":
             paragraphs += [p for p in re.split(r"\n\s*\n", c.source) if p.strip()]
+            captions += [cap for m in _FIGURE_DIRECTIVE.finditer(c.source) if (cap := _directive_caption(m.group(2)))]
         cap = c.get("metadata", {}).get("mystnb", {}).get("figure", {}).get("caption")
         if cap:
             captions.append(cap)
@@ -150,3 +164,143 @@ def test_book_helper_labels_what_ran():
     assert label_problems(cap, RunFacts.of({"classical"}, {"gt"}, "tiny")) == []
     assert all(label_problems(row, RunFacts.of({s.backbone}, {s.protocol}, "tiny")) == []
                for row, s in zip(table.index, specs))
+
+
+def test_glue_paper_vs_ours_prints_and_glues_what_the_page_shows(capsys):
+    """The table pages' one cell: setup lines printed, chart/table/caption glued under the keys
+    the page's directives use, the chart closed (shown once, by the directive)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geo6dpose.experiments import book_helpers
+
+    specs = grid.with_weight_free_standins(grid.table_specs("2", ["lmo"], "tiny"), lambda b: b == grid.CLASSICAL)
+    recs = [grid.RunRecord(s, "done", {"bop19_average_recall": 0.5}, 0.2, 1) if s.backbone == grid.CLASSICAL
+            else grid.RunRecord(s, "not run: dinov2_vitb14 weights absent") for s in specs]
+    glued = {}
+    table = book_helpers.glue_paper_vs_ours("2", recs, {}, "tiny", glue=lambda k, v, display: glued.setdefault(k, (v, display)),
+                                            extra_columns={"prior protocol": lambda r: labels.PROTOCOL_TITLES[r.spec.protocol]})
+    keys = book_helpers.glue_keys("2")
+    assert set(glued) == set(keys.values()) and not any(d for _, d in glued.values())
+    assert glued[keys["table"]][0] is table and list(table.columns[:4]) == ["dataset", "data", "prior protocol", "protocol"]
+    assert table.columns[4] == "backbone used"
+    assert glued[keys["caption"]][0].startswith(grid.CAPTIONS["2"]) and "classical" in glued[keys["caption"]][0]
+    assert not plt.fignum_exists(glued[keys["chart"]][0].number)
+    done = sum(r.status == "done" for r in recs)
+    assert f"{done} of {len(recs)} runs done here; not run: {len(recs) - done}" in capsys.readouterr().out
+
+
+# ---- every figure caption names its backbone and its data (issue 16, item 3) -------------------
+
+# What counts as naming them. Backbone: the one our figure used -- "classical" / "weight-free" / "oracle" /
+# a DINO name (DINO, DINOv2-B, dinov2_vitb14 ...) -- or "no backbone" for a figure that involves no
+# features (data, geometry, metrics on GT poses). Data: the dataset or images shown -- LM-O / lmo /
+# lmo-rgb / a "real RGB|image" / synthetic / the tiny subset or selection / the full subset /
+# T-LESS / YCB-V / BOP core datasets / HOPE / own object -- or "no data" for pure geometry. Only
+# text that is a claim about our figure counts (labels.claims: the paper's setup, what a
+# stand-in replaces and negations such as "not DINOv2" are removed first), so "the paper's
+# DINOv2-B on LM-O" names neither.
+_BACKBONE = re.compile(r"\bclassical\b|\bweight-free\b|\boracle\b|\bDINO[\w\-]*", re.I)
+_NO_BACKBONE = re.compile(r"\bno backbone\b", re.I)
+_DATA = re.compile(r"\bLM-?O\b|\blmo\b|\blmo[_-]rgb\b|\breal (?:RGB|image)|\bsynthetic\b|\btiny (?:subset|selection)\b"
+                   r"|\bfull subset\b|\bT-?LESS\b|\bYCB-?V\b|\bBOP core datasets\b|\bHOPE\b|\bown object\b", re.I)
+_NO_DATA = re.compile(r"\bno data\b", re.I)
+_GLUE_TEXT = re.compile(r"\{glue:text\}`([^`]+)`")
+
+
+def _generated_captions(key: str) -> list[str]:
+    """Every caption ``book_helpers`` may glue under ``key`` (``table6-caption``): each table's
+    ``grid.table_caption`` for both subsets, with and without weights, and with no run done.
+    Any other key: no known text (a caption leaning on it must name both itself)."""
+    from geo6dpose.experiments import book_helpers
+
+    t = next((t for t in grid.CAPTIONS if book_helpers.glue_keys(t)["caption"] == key), None)
+    if t is None:
+        return [f"<glued {key}>"]
+    out = []
+    for subset in ("tiny", "full"):
+        for have_weights in (False, True):
+            specs = [s for s in _specs(subset, have_weights) if s.table == t]
+            for none_done in (False, True):
+                recs = [grid.RunRecord(s, "done" if not none_done and (have_weights or s.backbone == grid.CLASSICAL)
+                                       else "not run: x") for s in specs]
+                out.append(grid.table_caption(t, subset, recs, "some CPU"))
+    return out
+
+
+def _expanded(caption: str) -> list[str]:
+    """The caption with each ``{glue:text}`` role replaced by each text it may show."""
+    m = _GLUE_TEXT.search(caption)
+    if m is None:
+        return [caption]
+    return [x for g in _generated_captions(m.group(1)) for x in _expanded(caption[:m.start()] + g + caption[m.end():])]
+
+
+def caption_gaps(caption: str) -> list[str]:
+    """What a figure caption fails to name, of "backbone" and "data" (empty = names both), for
+    every text its glued parts may show."""
+    gaps = set()
+    for text in _expanded(caption):
+        c = labels.claims(text)
+        if not (_BACKBONE.search(c) or _NO_BACKBONE.search(text)):
+            gaps.add("backbone")
+        if not (_DATA.search(c) or _NO_DATA.search(text)):
+            gaps.add("data")
+    return sorted(gaps)
+
+
+@pytest.mark.parametrize("caption, gaps", [
+    ("Estimated poses of the demo. The backbone and the data are named in the demo's log above.", ["backbone", "data"]),
+    ("MSSD / d per object, WAE against max-inliers (real LM-O image 2/3, GT masks).", ["backbone"]),
+    ("Similarity map of one scene patch; weight-free classical backbone.", ["data"]),
+    ("Recall@k on the LM-O tiny selection, not DINOv2.", ["backbone"]),  # a negation names nothing
+    ("Bars: the paper's DINOv2-B on the paper's LM-O.", ["backbone", "data"]),  # the paper's setup is not ours
+    ("{glue:text}`some-other-key`. Bars: grey, the paper's AR; blue, ours.", ["backbone", "data"]),
+])
+def test_caption_check_flags_a_caption_that_does_not_say_what_ran(caption, gaps):
+    assert caption_gaps(caption) == gaps
+
+
+@pytest.mark.parametrize("caption", [
+    "{glue:text}`table6-caption`. Bars: grey, the paper's AR; blue, ours.",
+    "Camera directions on the unit sphere: pure geometry, no backbone, no data.",
+    "LM-O test image 2/3 with its GT masks (no backbone).",
+    "Recall@k on the LM-O real RGB tiny selection, weight-free classical backbone, not DINOv2.",
+    "The synthetic view of the HOPE model, classical backbone unless DINOv2-B weights are installed.",
+])
+def test_caption_check_accepts_a_caption_that_names_both(caption):
+    assert caption_gaps(caption) == []
+
+
+@pytest.mark.parametrize("t", list(grid.CAPTIONS))
+def test_generated_table_captions_name_backbone_and_data(t):
+    """What ``{glue:text}`tableN-caption``` shows, in every case (subset, weights, nothing run)."""
+    from geo6dpose.experiments import book_helpers
+
+    assert caption_gaps(f"{{glue:text}}`{book_helpers.glue_keys(t)['caption']}`") == []
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_every_figure_caption_names_its_backbone_and_data(path):
+    bad = [(cap[:90], gaps) for cap in _notebook_texts(path)[1] if (gaps := caption_gaps(cap))]
+    assert bad == []
+
+
+_GLUE_USE = re.compile(r"\{glue:figure\}\s+(\S+)|\{glue:text\}`([^`:]+)")
+
+
+def test_table_pages_use_the_helper_and_its_glue_keys():
+    """Pages 05-10 build their chart and table with the one helper (no copied code), and every
+    glue key their directives show is one the helper glues (an unknown key fails the -W build)."""
+    from geo6dpose.experiments import book_helpers
+
+    pages = {p.stem: p.read_text() for p in NOTEBOOKS}
+    table_pages = {s: txt for s, txt in pages.items() if "book_helpers.glue_paper_vs_ours(" in txt}
+    assert sorted(table_pages) == sorted(s for s in pages if re.match(r"(0[5-9]|10)_table\d", s))
+    for stem, txt in table_pages.items():
+        t = re.search(r"book_helpers\.glue_paper_vs_ours\(\"(\d)\"", txt).group(1)
+        used = {a or b for a, b in _GLUE_USE.findall(txt)}
+        assert used == set(book_helpers.glue_keys(t).values()), stem
+        assert "def backbone_used" not in txt and "grid.table_rows(" not in txt and "plt.barh(" not in txt, stem

@@ -57,7 +57,7 @@ TABLE_DUMP = (
 
 
 def is_table_notebook(text: str) -> bool:
-    return "grid.table_rows(records)" in text and 'glue("table' in text
+    return "book_helpers.glue_paper_vs_ours(" in text  # the table pages' one cell: `records`, `table`
 
 
 def check_table_against_runs(rows: list[dict], out_dirs: list[str | None]) -> int:

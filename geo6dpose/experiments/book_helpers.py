@@ -5,7 +5,9 @@ experiment, not this boilerplate).
 paper's AR; blue: ours), the table (``grid.table_rows`` plus each run's data and the backbone it
 actually used) and the caption (``grid.table_caption``: what the runs used, then the paper's
 setup), so every label on a table page comes from the same honest-label rules
-(:mod:`geo6dpose.experiments.labels`).
+(:mod:`geo6dpose.experiments.labels`). :func:`glue_paper_vs_ours` is what a page's one (hidden) cell
+calls: it prints the setup lines, glues the three for the page's ``{glue:figure}`` directives
+(keys :func:`glue_keys`) and returns the table.
 """
 from __future__ import annotations
 
@@ -25,8 +27,10 @@ def backbone_used(record: grid.RunRecord) -> str:
     return f"{kind}: {weights}" if weights else kind
 
 
-def ours_table(records: list[grid.RunRecord], sources: dict) -> "pandas.DataFrame":
-    """One row per record, indexed by its (honest) row label: ours, the paper's, data, backbone."""
+def ours_table(records: list[grid.RunRecord], sources: dict, extra_columns: dict | None = None) -> "pandas.DataFrame":
+    """One row per record, indexed by its (honest) row label: ours, the paper's, data, backbone.
+
+    extra_columns: ``{name: f(record) -> str}``, columns inserted after "data" (Table 2's prior)."""
     import pandas as pd
 
     table = pd.DataFrame(grid.table_rows(records))
@@ -34,7 +38,9 @@ def ours_table(records: list[grid.RunRecord], sources: dict) -> "pandas.DataFram
         return table
     table.insert(2, "data", [sources[r.spec.dataset].label if r.spec.dataset in sources else r.spec.dataset
                              for r in records])
-    table.insert(4, "backbone used", [backbone_used(r) for r in records])
+    for i, (name, column) in enumerate((extra_columns or {}).items()):
+        table.insert(3 + i, name, [column(r) for r in records])
+    table.insert(table.columns.get_loc("protocol") + 1, "backbone used", [backbone_used(r) for r in records])
     return table.set_index("row")
 
 
@@ -58,7 +64,48 @@ def paper_vs_ours_chart(records: list[grid.RunRecord], subset: str):
 
 
 def paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict, subset: str,
-                  hardware: str = ""):
+                  hardware: str = "", extra_columns: dict | None = None):
     """(chart Figure, table DataFrame, caption str) of one paper table's page."""
-    return (paper_vs_ours_chart(records, subset), ours_table(records, sources),
+    return (paper_vs_ours_chart(records, subset), ours_table(records, sources, extra_columns),
             grid.table_caption(table, subset, records, hardware))
+
+
+def glue_keys(table: str) -> dict[str, str]:
+    """The glue keys of a table page: ``{"chart": "table6-chart", "table": "table6", "caption": "table6-caption"}``."""
+    return {"chart": f"table{table}-chart", "table": f"table{table}", "caption": f"table{table}-caption"}
+
+
+def setup_lines(records: list[grid.RunRecord], sources: dict, subset: str, hw: dict) -> list[str]:
+    """What a table page prints above its chart: our hardware beside the paper's, each data
+    source, and how many of the table's runs were done here."""
+    from geo6dpose.experiments import paper
+
+    gpu = f", {hw['gpu']}" if hw.get("gpu") else ", no GPU"
+    done = sum(r.status == "done" for r in records)
+    return ([f"ours: {subset} subset on {hw['cpu']} ({hw['cpu_count']} cores{gpu}); "
+             f"paper: {paper.TABLE1['Geo6DPose']['gpu']} GPU"]
+            + [f"data {name}: {s.label}; detections: {s.detections_label}" for name, s in sources.items()]
+            + [f"{done} of {len(records)} runs done here; not run: {len(records) - done}"])
+
+
+def glue_paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict, subset: str,
+                       extra_columns: dict | None = None, glue=None) -> "pandas.DataFrame":
+    """A table page's one cell: print :func:`setup_lines`, glue the chart, table and caption of
+    :func:`paper_vs_ours` (keys :func:`glue_keys`, not displayed: the page's ``{glue:figure}``
+    directives show them) and return the table. ``glue``: ``myst_nb.glue`` unless given (tests)."""
+    import matplotlib.pyplot as plt
+
+    from geo6dpose.provenance import hardware
+
+    if glue is None:
+        from myst_nb import glue
+    hw = hardware()
+    print("\n".join(setup_lines(records, sources, subset, hw)))
+    fig, df, caption = paper_vs_ours(table, records, sources, subset,
+                                     f"{hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}", extra_columns)
+    keys = glue_keys(table)
+    glue(keys["chart"], fig, display=False)
+    plt.close(fig)  # shown once, by the page's {glue:figure}, not again as this cell's output
+    glue(keys["table"], df, display=False)
+    glue(keys["caption"], caption, display=False)
+    return df
