@@ -89,7 +89,7 @@ def cmd_demo(a) -> int:
 def cmd_tables(a) -> int:
     from geo6dpose.errors import ConfigError
     from geo6dpose.experiments import ray_grid
-    from geo6dpose.experiments.grid import tables_command
+    from geo6dpose.experiments.tables import tables_command
 
     chunk = a.chunk_images or ray_grid.tasks.CHUNK_IMAGES
     if chunk < 1:

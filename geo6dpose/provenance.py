@@ -52,6 +52,7 @@ PRESENTATION_ONLY = frozenset({
     "experiments/bench.py", "experiments/book_build.py", "experiments/book_helpers.py",
     "experiments/book_offline.py", "experiments/labels.py", "experiments/paper.py", "experiments/probe.py",
     "experiments/ray_grid.py", "experiments/sweep.py", "experiments/consistency.py", "experiments/fidelity.py",
+    "experiments/tables.py",
 })
 
 

@@ -24,7 +24,7 @@ import pytest
 pytest.importorskip("ray")
 
 from geo6dpose.bop.results import ResultTable, read_results_csv, write_results_csv  # noqa: E402
-from geo6dpose.experiments import grid, ray_grid, tasks  # noqa: E402
+from geo6dpose.experiments import grid, ray_grid, tables, tasks  # noqa: E402
 from geo6dpose.io import read_json  # noqa: E402
 
 OBJECTS = (2, 3)
@@ -208,7 +208,7 @@ def test_dry_run_full_without_data(tmp_path, monkeypatch):
     monkeypatch.setenv("GEO6D_DATASETS", str(tmp_path / "nothing"))
     text = ray_grid.dry_run_command(tmp_path / "results", "all", "full", log=lambda *a: None)
     assert "datasets missing: lmo, tless, tudl, icbin, itodd, hb, ycbv" in text
-    for t in grid.CAPTIONS:
+    for t in tables.CAPTIONS:
         assert f"Table {t}:" in text
     assert "| 200 | 1445 |" in text and "| 1000 | 6423 |" in text  # LM-O and T-LESS BOP'19 targets
     assert "| cannot run: lmo absent; dinov2_vitb14 weights absent |" in text or "| cannot run: lmo absent |" in text

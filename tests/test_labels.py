@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from geo6dpose.experiments import grid, labels
+from geo6dpose.experiments import grid, labels, tables
 from geo6dpose.experiments.labels import RunFacts, label_problems
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +24,7 @@ CLASSICAL_ONLY = RunFacts.of({"classical"}, {"gt"}, "tiny")
 def _specs(subset: str, have_weights: bool) -> list[grid.RunSpec]:
     specs = grid.table_specs  # every table's rows, plus the weight-free stand-ins grid adds
     avail = (lambda b: True) if have_weights else (lambda b: b == grid.CLASSICAL)
-    return [s for t in grid.CAPTIONS for s in grid.with_weight_free_standins(specs(t, DATASETS[subset], subset), avail)]
+    return [s for t in tables.CAPTIONS for s in grid.with_weight_free_standins(specs(t, DATASETS[subset], subset), avail)]
 
 
 def _facts(spec: grid.RunSpec, subset: str) -> RunFacts:
@@ -79,22 +79,22 @@ def test_grid_row_labels_are_honest(subset, have_weights):
 @pytest.mark.parametrize("have_weights", [False, True])
 def test_grid_captions_are_honest(subset, have_weights):
     bad = []
-    for t in grid.CAPTIONS:
+    for t in tables.CAPTIONS:
         specs = [s for s in _specs(subset, have_weights) if s.table == t]
         done = [grid.RunRecord(s, "done" if (have_weights or s.backbone == grid.CLASSICAL) else "not run: x")
                 for s in specs]
-        cap = grid.table_caption(t, subset, done, "some CPU")
+        cap = tables.table_caption(t, subset, done, "some CPU")
         ran = [r.spec for r in done if r.status == "done"]
         facts = RunFacts.of({s.backbone for s in ran}, {s.protocol for s in ran}, subset)
         bad += label_problems(cap, facts)
-        assert subset in cap and grid.PAPER_SETUPS[t] in cap
+        assert subset in cap and tables.PAPER_SETUPS[t] in cap
     assert bad == []
 
 
 def test_caption_follows_the_protocol_used():
     spec = grid.table_specs("4", ["lmo"], "tiny")[0]
     classical = grid.with_weight_free_standins([spec], lambda b: b == grid.CLASSICAL)[-1]
-    cap = grid.table_caption("4", "tiny", [grid.RunRecord(classical, "done")])
+    cap = tables.table_caption("4", "tiny", [grid.RunRecord(classical, "done")])
     assert "GT masks" in cap and "classical" in cap and "(object(s) [9])" in cap
     assert label_problems(cap, RunFacts.of({"classical"}, {"gt"}, "tiny")) == []
 
@@ -186,7 +186,7 @@ def test_glue_paper_vs_ours_prints_and_glues_what_the_page_shows(capsys):
     assert set(glued) == set(keys.values()) and not any(d for _, d in glued.values())
     assert glued[keys["table"]][0] is table and list(table.columns[:4]) == ["dataset", "data", "prior protocol", "protocol"]
     assert table.columns[4] == "backbone used"
-    assert glued[keys["caption"]][0].startswith(grid.CAPTIONS["2"]) and "classical" in glued[keys["caption"]][0]
+    assert glued[keys["caption"]][0].startswith(tables.CAPTIONS["2"]) and "classical" in glued[keys["caption"]][0]
     assert not plt.fignum_exists(glued[keys["chart"]][0].number)
     done = sum(r.status == "done" for r in recs)
     assert f"{done} of {len(recs)} runs done here; not run: {len(recs) - done}" in capsys.readouterr().out
@@ -212,11 +212,11 @@ _GLUE_TEXT = re.compile(r"\{glue:text\}`([^`]+)`")
 
 def _generated_captions(key: str) -> list[str]:
     """Every caption ``book_helpers`` may glue under ``key`` (``table6-caption``): each table's
-    ``grid.table_caption`` for both subsets, with and without weights, and with no run done.
+    ``tables.table_caption`` for both subsets, with and without weights, and with no run done.
     Any other key: no known text (a caption leaning on it must name both itself)."""
     from geo6dpose.experiments import book_helpers
 
-    t = next((t for t in grid.CAPTIONS if book_helpers.glue_keys(t)["caption"] == key), None)
+    t = next((t for t in tables.CAPTIONS if book_helpers.glue_keys(t)["caption"] == key), None)
     if t is None:
         return [f"<glued {key}>"]
     out = []
@@ -226,7 +226,7 @@ def _generated_captions(key: str) -> list[str]:
             for none_done in (False, True):
                 recs = [grid.RunRecord(s, "done" if not none_done and (have_weights or s.backbone == grid.CLASSICAL)
                                        else "not run: x") for s in specs]
-                out.append(grid.table_caption(t, subset, recs, "some CPU"))
+                out.append(tables.table_caption(t, subset, recs, "some CPU"))
     return out
 
 
@@ -274,7 +274,7 @@ def test_caption_check_accepts_a_caption_that_names_both(caption):
     assert caption_gaps(caption) == []
 
 
-@pytest.mark.parametrize("t", list(grid.CAPTIONS))
+@pytest.mark.parametrize("t", list(tables.CAPTIONS))
 def test_generated_table_captions_name_backbone_and_data(t):
     """What ``{glue:text}`tableN-caption``` shows, in every case (subset, weights, nothing run)."""
     from geo6dpose.experiments import book_helpers
@@ -303,4 +303,4 @@ def test_table_pages_use_the_helper_and_its_glue_keys():
         t = re.search(r"book_helpers\.glue_paper_vs_ours\(\"(\d)\"", txt).group(1)
         used = {a or b for a, b in _GLUE_USE.findall(txt)}
         assert used == set(book_helpers.glue_keys(t).values()), stem
-        assert "def backbone_used" not in txt and "grid.table_rows(" not in txt and "plt.barh(" not in txt, stem
+        assert "def backbone_used" not in txt and "tables.table_rows(" not in txt and "plt.barh(" not in txt, stem

@@ -87,7 +87,7 @@ def check_table_against_runs(rows: list[dict], out_dirs: list[str | None]) -> in
 
 
 def test_table_check_catches_a_table_that_is_not_its_run_record(tmp_path):
-    from geo6dpose.experiments import grid
+    from geo6dpose.experiments import grid, tables
     from geo6dpose.io import write_json
 
     spec = grid.table_specs("6", ["lmo"], "tiny")[0]
@@ -97,7 +97,7 @@ def test_table_check_catches_a_table_that_is_not_its_run_record(tmp_path):
                                   "dataset": "lmo", "protocol": spec.protocol})
     write_json(out / "scores_bop19.json", scores)
     recs = [grid.cached_record(spec, out), grid.RunRecord(spec, "not run: no weights")]
-    rows = [{k: str(v) for k, v in r.items()} for r in grid.table_rows(recs)]
+    rows = [{k: str(v) for k, v in r.items()} for r in tables.table_rows(recs)]
     assert check_table_against_runs(rows, [str(out), None]) == 1
     for key, wrong in (("AR (ours)", "43.3"), ("t s/img (ours)", "1.200"), ("images", "2")):
         with pytest.raises(AssertionError):

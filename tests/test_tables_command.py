@@ -1,4 +1,4 @@
-"""``geo6dpose tables`` (grid.tables_command): rendering, run-cache keys and stand-in rows, on fake
+"""``geo6dpose tables`` (tables.tables_command): rendering, run-cache keys and stand-in rows, on fake
 data sources and a monkeypatched ``run`` / estimator, so no onboarding or evaluation happens."""
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 
 from geo6dpose.cli import main
 from geo6dpose.experiments import grid as G
+from geo6dpose.experiments import tables
 from geo6dpose.io import write_json
 
 
@@ -41,13 +42,13 @@ def _table_lines(md: str) -> list[list[str]]:
 
 
 def test_tables_command_writes_markdown_and_latex_of_every_run(fake_grid, tmp_path):
-    done = G.tables_command(out=tmp_path, tables="2,6", subset="tiny", log=lambda *a: None)
+    done = tables.tables_command(out=tmp_path, tables="2,6", subset="tiny", log=lambda *a: None)
     assert list(done) == ["2", "6"]
     for t, recs in done.items():
         md = (tmp_path / "tables" / f"table{t}.md").read_text()
         tex = (tmp_path / "tables" / f"table{t}.tex").read_text()
         header, sep, *body = _table_lines(md)
-        assert header == list(G.table_rows(recs)[0])
+        assert header == list(tables.table_rows(recs)[0])
         assert header[:4] == ["row", "dataset", "protocol", "backbone"]
         assert {"AR (ours)", "t s/img (ours)", "images", "AR (paper)", "t (paper)"} <= set(header)
         assert len(body) == len(recs) and set(sep) == {"---"}
@@ -56,7 +57,7 @@ def test_tables_command_writes_markdown_and_latex_of_every_run(fake_grid, tmp_pa
             assert cells[:4] == [r.spec.row, r.spec.dataset, r.spec.protocol, r.spec.backbone]
             assert c["AR (ours)"] == f"{r.ar:.1f}" and c["t s/img (ours)"] == f"{r.time_per_image:.3f}"
             assert c["AR (paper)"] == ("-" if r.spec.paper_ar is None else f"{r.spec.paper_ar:.1f}")
-        assert md.startswith(f"**{G.CAPTIONS[t]}") and "tiny" in md.splitlines()[0]
+        assert md.startswith(f"**{tables.CAPTIONS[t]}") and "tiny" in md.splitlines()[0]
         # LaTeX: one tabular line per record, with TeX's specials escaped
         assert tex.count(r" \\") == len(recs) + 1 and f"\\label{{tab:table{t}}}" in tex
         assert "AR (ours)" in tex and "\\%" not in md and "_" not in tex.replace("\\_", "")
@@ -65,7 +66,7 @@ def test_tables_command_writes_markdown_and_latex_of_every_run(fake_grid, tmp_pa
 
 
 def test_standin_rows_run_the_classical_backbone_without_paper_values(fake_grid, tmp_path):
-    recs = G.tables_command(out=tmp_path, tables="6", subset="tiny", log=lambda *a: None)["6"]
+    recs = tables.tables_command(out=tmp_path, tables="6", subset="tiny", log=lambda *a: None)["6"]
     dino = [r for r in recs if r.spec.backbone != G.CLASSICAL]
     standins = [r for r in recs if r.spec.backbone == G.CLASSICAL]
     assert dino and len(standins) == len(dino)  # one weight-free copy per DINO row
@@ -83,11 +84,11 @@ def test_standin_rows_run_the_classical_backbone_without_paper_values(fake_grid,
 
 def test_reasons_and_no_gt_are_rendered_instead_of_numbers():
     spec = G.table_specs("6", ["lmo"], "tiny")[0]
-    rows = G.table_rows([G.RunRecord(spec, "not run: dinov2_vitb14 weights absent"),
+    rows = tables.table_rows([G.RunRecord(spec, "not run: dinov2_vitb14 weights absent"),
                          G.RunRecord(spec, "done", {}, 0.25, 3)])
     assert rows[0]["AR (ours)"] == "not run: dinov2_vitb14 weights absent" and rows[0]["t s/img (ours)"] == ""
     assert rows[1]["AR (ours)"] == G.NO_GT_SCORE and rows[1]["images"] == 3
-    tex = G.render_latex([{"a_b": "50%", "c": "x & y"}], "cap_1", "tab:x")
+    tex = tables.render_latex([{"a_b": "50%", "c": "x & y"}], "cap_1", "tab:x")
     assert r"a\_b & c \\" in tex and r"50\% & x \& y \\" in tex and r"\caption{cap\_1}" in tex
 
 

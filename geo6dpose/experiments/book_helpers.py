@@ -2,8 +2,8 @@
 experiment, not this boilerplate).
 
 :func:`paper_vs_ours` takes the records of ``grid.run_table`` and returns the bar chart (grey: the
-paper's AR; blue: ours), the table (``grid.table_rows`` plus each run's data and the backbone it
-actually used) and the caption (``grid.table_caption``: what the runs used, then the paper's
+paper's AR; blue: ours), the table (``tables.table_rows`` plus each run's data and the backbone it
+actually used) and the caption (``tables.table_caption``: what the runs used, then the paper's
 setup), so every label on a table page comes from the same honest-label rules
 (:mod:`geo6dpose.experiments.labels`). :func:`glue_paper_vs_ours` is what a page's one (hidden) cell
 calls: it prints the setup lines, glues the three for the page's ``{glue:figure}`` directives
@@ -11,7 +11,7 @@ calls: it prints the setup lines, glues the three for the page's ``{glue:figure}
 """
 from __future__ import annotations
 
-from geo6dpose.experiments import grid
+from geo6dpose.experiments import grid, tables
 
 
 def backbone_used(record: grid.RunRecord) -> str:
@@ -33,7 +33,7 @@ def ours_table(records: list[grid.RunRecord], sources: dict, extra_columns: dict
     extra_columns: ``{name: f(record) -> str}``, columns inserted after "data" (Table 2's prior)."""
     import pandas as pd
 
-    table = pd.DataFrame(grid.table_rows(records))
+    table = pd.DataFrame(tables.table_rows(records))
     if table.empty:
         return table
     table.insert(2, "data", [sources[r.spec.dataset].label if r.spec.dataset in sources else r.spec.dataset
@@ -67,7 +67,7 @@ def paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict, subs
                   hardware: str = "", extra_columns: dict | None = None):
     """(chart Figure, table DataFrame, caption str) of one paper table's page."""
     return (paper_vs_ours_chart(records, subset), ours_table(records, sources, extra_columns),
-            grid.table_caption(table, subset, records, hardware))
+            tables.table_caption(table, subset, records, hardware))
 
 
 def glue_keys(table: str) -> dict[str, str]:

@@ -1,4 +1,4 @@
-"""The experiment grid behind the paper's tables: named config sets, a cached runner, renderers.
+"""The experiment grid behind the paper's tables: named config sets and a cached runner.
 
 Each table is a list of :class:`RunSpec` (backbone, layer, PCA, alpha/delta, k, selector,
 protocol) over the datasets the chosen subset provides. A run's outputs live in
@@ -19,6 +19,7 @@ Subsets (``GEO6D_SUBSET``):
 
 Without DINO weights, rows whose varied factor is not the backbone also run with the
 weight-free classical backbone, labelled as such, so the trend of each ablation is visible.
+:mod:`geo6dpose.experiments.tables` renders the records (rows, captions, Markdown, LaTeX).
 """
 from __future__ import annotations
 
@@ -398,7 +399,7 @@ def run(spec: RunSpec, src: DataSource, subset: str, results: Path, log=print) -
         scores = run_evaluation(src.root, src.name, "test", csv, targets_path=targets_path, out_dir=out,
                                 progress=False)
     rec = finish_run(spec, src, out, scores, info, len(targets), time.perf_counter() - t0)
-    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {_fmt(rec.ar) if ds.has_gt else NO_GT_SCORE}  {rec.time_per_image:.3f} s/img")
+    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {f'{rec.ar:.1f}' if ds.has_gt and rec.ar is not None else NO_GT_SCORE}  {rec.time_per_image:.3f} s/img")
     return rec
 
 
@@ -453,101 +454,3 @@ def run_table(table: str, subset: str | None = None, results: str | Path = "resu
     results = Path(results)
     specs, srcs = grid_specs(table, subset, results)
     return [run(s, srcs[s.dataset], subset, results, log) for s in specs]
-
-
-# ---- rendering -------------------------------------------------------------------------------
-
-def _fmt(v, digits=1) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
-
-
-def table_rows(records: list[RunRecord]) -> list[dict]:
-    """One dict per record: row, dataset, protocol, backbone, ours (AR %, s/img) or the reason, paper."""
-    rows = []
-    for r in records:
-        done = r.status == "done"
-        rows.append({"row": r.spec.row, "dataset": r.spec.dataset, "protocol": r.spec.protocol,
-                     "backbone": r.spec.backbone, "AR (ours)": (_fmt(r.ar) if r.scores else NO_GT_SCORE) if done else r.status,
-                     "t s/img (ours)": _fmt(r.time_per_image, 3) if done else "", "images": r.n_images if done else "",
-                     "instances": r.n_instances if done else "",
-                     "AR (paper)": _fmt(r.spec.paper_ar), "t (paper)": _fmt(r.spec.paper_time, 2)})
-    return rows
-
-
-def render_markdown(rows: list[dict], caption: str) -> str:
-    cols = list(rows[0]) if rows else []
-    lines = [f"**{caption}**", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
-
-
-def render_latex(rows: list[dict], caption: str, label: str) -> str:
-    cols = list(rows[0]) if rows else []
-    esc = lambda s: str(s).replace("_", r"\_").replace("%", r"\%").replace("&", r"\&")
-    body = "\n".join(" & ".join(esc(r[c]) for c in cols) + r" \\" for r in rows)
-    return (f"\\begin{{table}}[t]\n\\centering\n\\caption{{{esc(caption)}}}\n\\label{{{label}}}\n"
-            f"\\begin{{tabular}}{{{'l' * len(cols)}}}\n\\toprule\n{' & '.join(esc(c) for c in cols)} \\\\\n\\midrule\n"
-            f"{body}\n\\bottomrule\n\\end{{tabular}}\n\\end{{table}}\n")
-
-
-# What each table varies (no claim about data or masks: table_caption adds what was used).
-CAPTIONS = {
-    "1": "Table 1: AR (%) per dataset and time per image",
-    "2": "Table 2: AR (%) under the detection-prior protocols",
-    "3": "Table 3: feature extractor (backbone, PCA, layer), 618 templates",
-    "4": "Table 4: template density (alpha, delta -> N_V)",
-    "5": "Table 5: top-k and dense pre-filter",
-    "6": "Table 6: pose selector (WAE vs max inliers)",
-}
-# The paper's setup of each table (the "paper:" part of the caption).
-PAPER_SETUPS = {
-    "1": "paper: 7 BOP core datasets, CNOS-tgt masks, RTX A4000",
-    "2": "paper: 7 BOP core datasets, CNOS-conf / CNOS-tgt detections and GT masks, RTX A4000",
-    **{t: "paper: LM-O, CNOS masks, RTX A4000" for t in ("3", "4", "5", "6")},
-}
-
-
-def table_caption(table: str, subset: str, records: list[RunRecord], hardware: str = "") -> str:
-    """Caption of a table's rendering: what it varies, then what our runs used (subset, datasets,
-    objects, masks, backbones: only the runs that were done), then the paper's setup."""
-    done = [r for r in records if r.status == "done"]
-    if done:
-        facts = labels.RunFacts.of({r.spec.backbone for r in done}, {r.spec.protocol for r in done}, subset)
-        objs = sorted({o for r in done for o in (r.spec.objects or ())})
-        data = ", ".join(sorted({r.spec.dataset for r in done})) + (f" (object(s) {objs})" if objs else "")
-        ours = f"ours: {labels.describe_runs(facts)}, on {data}; {len(done)} of {len(records)} runs done"
-    else:
-        ours = f"ours: {subset} subset, none of the {len(records)} runs could be done here (no backbone ran)"
-    return f"{CAPTIONS[table]} -- {ours}{', ' + hardware if hardware else ''}; {PAPER_SETUPS[table]}"
-
-
-def table_ids(tables: str = "all") -> list[str]:
-    """``"all"`` or ``"2,6"`` -> the table ids."""
-    return list(CAPTIONS) if tables == "all" else [t.strip() for t in tables.split(",")]
-
-
-def write_table(t: str, recs: list[RunRecord], out: Path, subset: str) -> None:
-    """Render one table's records to ``out/tables/table{t}.{md,tex}`` (atomic writes)."""
-    from geo6dpose.io import atomic_write
-    from geo6dpose.provenance import hardware
-
-    rows = table_rows(recs)
-    hw = hardware()
-    cap = table_caption(t, subset, recs, f"{hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}")
-    with atomic_write(Path(out) / "tables" / f"table{t}.md") as f:
-        f.write(render_markdown(rows, cap))
-    with atomic_write(Path(out) / "tables" / f"table{t}.tex") as f:
-        f.write(render_latex(rows, cap, f"tab:table{t}"))
-
-
-def tables_command(out: Path, tables: str = "all", subset: str = "tiny", log=print) -> dict[str, list[RunRecord]]:
-    """``make tables --serial``: run every table's grid in this process and write
-    results/tables/table{N}.{md,tex} (``geo6dpose.experiments.ray_grid`` runs the same grid on Ray)."""
-    done = {}
-    for t in table_ids(tables):
-        log(f"Table {t} ({subset} subset)")
-        recs = run_table(t, subset, out, log)
-        write_table(t, recs, out, subset)
-        done[t] = recs
-    log(f"tables written to {out / 'tables'}")
-    return done

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from geo6dpose.errors import ConfigError, Geo6DError
 from geo6dpose.experiments import grid, paper, tasks
+from geo6dpose.experiments import tables as table_render
 from geo6dpose.experiments.grid import RunRecord
 from geo6dpose.io import read_json
 
@@ -224,9 +225,9 @@ def grid_groups(tables: str, subset: str, results: Path, all_datasets: bool = Fa
     ``device``: where the backbone tasks run (part of each run's key: GPU results are cached apart).
     """
     groups, missing = {}, {}
-    for t in grid.table_ids(tables):
-        if t not in grid.CAPTIONS:
-            raise ConfigError(f"unknown table {t!r}; tables are {', '.join(grid.CAPTIONS)}")
+    for t in table_render.table_ids(tables):
+        if t not in table_render.CAPTIONS:
+            raise ConfigError(f"unknown table {t!r}; tables are {', '.join(table_render.CAPTIONS)}")
         names = list(paper.DATASETS) if all_datasets and subset == "full" else None
         specs, srcs = grid.grid_specs(t, subset, results, names)
         if device != "cpu":
@@ -253,7 +254,7 @@ def tables_command_ray(out: Path, tables: str = "all", subset: str = "tiny", ray
                            threads=torch.get_num_threads() if local else None)
     res = run_grid(plan, address=ray_address, log=log)
     for t, recs in res.records.items():
-        grid.write_table(t, recs, out, subset)
+        table_render.write_table(t, recs, out, subset)
     ran = ", ".join(f"{n} {k}" for k, n in sorted(res.tasks_run.items())) or "none"
     runs = [r for recs in res.records.values() for r in recs]
     log(f"grid: {len(runs)} runs ({sum(r.status == 'done' for r in runs)} done, "
