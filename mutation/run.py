@@ -42,16 +42,17 @@ def slug(path: str) -> str:
     return path.replace("/", "__").removesuffix(".py")
 
 
-def mutmut_block(path: str, tests: list[str]) -> str:
+def mutmut_block(path: str, tests: list[str], deselect: list[str] = ()) -> str:
     def arr(xs):
         return "[" + ", ".join(json.dumps(x) for x in xs) + "]"
 
+    extra = [a for d in deselect for a in ("--deselect", d)]
     return "\n".join([
         "", "[tool.mutmut]",
         'source_paths = ["geo6dpose"]',
         f"only_mutate = {arr([path])}",
         f"pytest_add_cli_args_test_selection = {arr(tests)}",
-        'pytest_add_cli_args = ["-p", "no:cacheprovider", "-p", "no:xdist", "-q", "-x"]',
+        f'pytest_add_cli_args = {arr(["-p", "no:cacheprovider", "-p", "no:xdist", "-q", "-x", *extra])}',
         # workers fork from the process that ran the tests once, so numba's compiled kernels are
         # inherited (a fresh interpreter per mutant recompiles them: seconds of CPU, read as
         # timeouts); single-threaded torch/numba (run_mutmut's env) keeps the fork safe
@@ -61,7 +62,7 @@ def mutmut_block(path: str, tests: list[str]) -> str:
     ])
 
 
-def prepare(work: Path, path: str, tests: list[str]) -> None:
+def prepare(work: Path, path: str, tests: list[str], deselect: list[str] = ()) -> None:
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
@@ -71,7 +72,7 @@ def prepare(work: Path, path: str, tests: list[str]) -> None:
     text = (REPO / "pyproject.toml").read_text()
     if "[tool.mutmut]" in text:
         raise SystemExit("pyproject.toml already has a [tool.mutmut] block: this script writes its own")
-    (work / "pyproject.toml").write_text(text + mutmut_block(path, tests))
+    (work / "pyproject.toml").write_text(text + mutmut_block(path, tests, deselect))
 
 
 def run_mutmut(work: Path, max_children: int) -> tuple[int, float]:
@@ -126,11 +127,11 @@ def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
         prev = RESULTS / f"{slug(path)}.json"
         rc, wall = None, json.loads(prev.read_text())["wall_s"] if prev.exists() else float("nan")
     else:
-        prepare(work, path, tests)
+        prepare(work, path, tests, t.get("deselect", []))
         print(f"mutmut: {path} against {' '.join(tests)}", flush=True)
         rc, wall = run_mutmut(work, max_children)
     status = collect(work, path)
-    out = {"path": path, "tests": tests, "wall_s": round(wall, 1), "mutmut_exit": rc,
+    out = {"path": path, "tests": tests, "deselect": t.get("deselect", []), "wall_s": round(wall, 1), "mutmut_exit": rc,
            "mutmut_version": _mutmut_version(), "status": status,
            "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED])}
     RESULTS.mkdir(exist_ok=True)
@@ -168,7 +169,8 @@ def report() -> str:
         rows.append(f"| `{r['path']}` | {n} | {killed} ({timeouts} by timeout) | {len(surv)} | {len(explained)} | "
                     f"{len(undecided)} | {100 * killed / max(n, 1):.1f} % | "
                     f"{100 * (killed + len(explained)) / max(n, 1):.1f} % | {r['wall_s']:.0f} s | "
-                    f"{' '.join(r['tests'])} | {r.get('note', '')} |")
+                    f"{' '.join(r['tests'])}{''.join(' (not ' + d + ')' for d in r.get('deselect', []))} | "
+                    f"{r.get('note', '')} |")
         if surv:
             details.append(f"\n### `{r['path']}`: {len(surv)} surviving\n")
             for k in surv:

@@ -162,10 +162,12 @@ def test_gt_results_score_one_on_image_3_with_vsd(lmo, gt_results):
     assert r.average_recall == 1.0
 
 
-def test_vsd_runs_on_image_3_for_megapose_in_workers_too(lmo, megapose):
-    targets = image3(lmo)
-    r1 = S.evaluate(lmo, megapose, targets, metrics=("vsd",), progress=False)
-    vsd = r1.metrics["vsd"]
+def _vsd_image3(lmo, megapose, workers=1):
+    return S.evaluate(lmo, megapose, image3(lmo), metrics=("vsd",), workers=workers, progress=False).metrics["vsd"]
+
+
+def test_vsd_on_image_3_for_megapose_is_pinned(lmo, megapose):
+    vsd = _vsd_image3(lmo, megapose)
     assert vsd.recalls.shape == (10, 10) and 0 < vsd.average_recall < 1
     # no published VSD exists for one image: this pins the current value at the recall granularity
     # (1 / (8 targets * 100 (tau, theta) cells)), so any changed match is caught.
@@ -174,8 +176,12 @@ def test_vsd_runs_on_image_3_for_megapose_in_workers_too(lmo, megapose):
     np.testing.assert_array_equal(vsd.tp_counts[:, -1], [2, 4, 4, 5, 5, 5, 5, 6, 6, 6])  # theta = 0.5
     # a larger misalignment tolerance or threshold never lowers the recall
     assert np.all(np.diff(vsd.recalls, axis=0) >= 0) and np.all(np.diff(vsd.recalls, axis=1) >= 0)
-    r2 = S.evaluate(lmo, megapose, targets, metrics=("vsd",), workers=2, progress=False)
-    np.testing.assert_array_equal(r2.metrics["vsd"].recalls, vsd.recalls)
+
+
+def test_vsd_in_worker_processes_equals_one_process(lmo, megapose):
+    one, two = _vsd_image3(lmo, megapose), _vsd_image3(lmo, megapose, workers=2)
+    np.testing.assert_array_equal(two.tp_counts, one.tp_counts)
+    np.testing.assert_array_equal(two.recalls, one.recalls)
 
 
 def test_only_the_top_inst_count_estimates_count(lmo, gt_results):
