@@ -42,7 +42,7 @@ def slug(path: str) -> str:
     return path.replace("/", "__").removesuffix(".py")
 
 
-def mutmut_block(path: str, tests: list[str], deselect: list[str] = ()) -> str:
+def mutmut_block(path: str, tests: list[str], deselect: list[str] = (), isolation: str = "fork") -> str:
     def arr(xs):
         return "[" + ", ".join(json.dumps(x) for x in xs) + "]"
 
@@ -53,16 +53,18 @@ def mutmut_block(path: str, tests: list[str], deselect: list[str] = ()) -> str:
         f"only_mutate = {arr([path])}",
         f"pytest_add_cli_args_test_selection = {arr(tests)}",
         f'pytest_add_cli_args = {arr(["-p", "no:cacheprovider", "-p", "no:xdist", "-q", "-x", *extra])}',
-        # workers fork from the process that ran the tests once, so numba's compiled kernels are
-        # inherited (a fresh interpreter per mutant recompiles them: seconds of CPU, read as
-        # timeouts); single-threaded torch/numba (run_mutmut's env) keeps the fork safe
-        'process_isolation = "fork"',
+        # "fork": workers fork from the process that ran the tests once, so numba's compiled
+        # kernels are inherited (a fresh interpreter per mutant recompiles them: seconds of CPU,
+        # read as timeouts); single-threaded torch/numba (run_mutmut's env) keeps the fork safe.
+        # "forkserver" (targets.toml `isolation`) for files whose tests render: an EGL context
+        # inherited through fork hangs the child, and every hang read as a "timeout" kill.
+        f'process_isolation = "{isolation}"',
         "use_git_change_detection = false",
         "",
     ])
 
 
-def prepare(work: Path, path: str, tests: list[str], deselect: list[str] = ()) -> None:
+def prepare(work: Path, path: str, tests: list[str], deselect: list[str] = (), isolation: str = "fork") -> None:
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
@@ -72,7 +74,7 @@ def prepare(work: Path, path: str, tests: list[str], deselect: list[str] = ()) -
     text = (REPO / "pyproject.toml").read_text()
     if "[tool.mutmut]" in text:
         raise SystemExit("pyproject.toml already has a [tool.mutmut] block: this script writes its own")
-    (work / "pyproject.toml").write_text(text + mutmut_block(path, tests, deselect))
+    (work / "pyproject.toml").write_text(text + mutmut_block(path, tests, deselect, isolation))
 
 
 def run_mutmut(work: Path, max_children: int) -> tuple[int, float]:
@@ -127,11 +129,12 @@ def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
         prev = RESULTS / f"{slug(path)}.json"
         rc, wall = None, json.loads(prev.read_text())["wall_s"] if prev.exists() else float("nan")
     else:
-        prepare(work, path, tests, t.get("deselect", []))
+        prepare(work, path, tests, t.get("deselect", []), t.get("isolation", "fork"))
         print(f"mutmut: {path} against {' '.join(tests)}", flush=True)
         rc, wall = run_mutmut(work, max_children)
     status = collect(work, path)
-    out = {"path": path, "tests": tests, "deselect": t.get("deselect", []), "wall_s": round(wall, 1), "mutmut_exit": rc,
+    out = {"path": path, "tests": tests, "deselect": t.get("deselect", []), "isolation": t.get("isolation", "fork"),
+           "wall_s": round(wall, 1), "mutmut_exit": rc,
            "mutmut_version": _mutmut_version(), "status": status,
            "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED])}
     RESULTS.mkdir(exist_ok=True)
