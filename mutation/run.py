@@ -9,6 +9,7 @@ from every stored result plus the explanations of surviving mutants in ``mutatio
     python mutation/run.py                                   # every file
     python mutation/run.py --files geo6dpose/inference/wae.py --max-children 1
     python mutation/run.py --report-only                     # rebuild report.md from results/
+    python mutation/run.py --files F --rerun-survivors       # after new tests: re-test F's survivors only
 
 mutmut mangles a mutant's name as ``<module>.x_<function>__mutmut_<n>`` (or ``xǁClassǁmethod``).
 """
@@ -77,7 +78,7 @@ def prepare(work: Path, path: str, tests: list[str], deselect: list[str] = (), i
     (work / "pyproject.toml").write_text(text + mutmut_block(path, tests, deselect, isolation))
 
 
-def run_mutmut(work: Path, max_children: int) -> tuple[int, float]:
+def run_mutmut(work: Path, max_children: int, names: list[str] = ()) -> tuple[int, float]:
     env = dict(os.environ)
     # the copied tests resolve ../shared/data from the copy: point them at the real one
     env.setdefault("GEO6D_SHARED_DATA", str(REPO.parent / "shared" / "data"))
@@ -90,7 +91,7 @@ def run_mutmut(work: Path, max_children: int) -> tuple[int, float]:
     env["NUMBA_THREADING_LAYER"] = "workqueue"
     t0 = time.perf_counter()
     with open(work / "mutmut.log", "w") as log:
-        rc = subprocess.call([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children)],
+        rc = subprocess.call([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children), *names],
                              cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
     return rc, time.perf_counter() - t0
 
@@ -142,6 +143,43 @@ def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
     n = len(status)
     k = sum(s in KILLED for s in status.values())
     print(f"  {k}/{n} killed ({100 * k / max(n, 1):.1f} %) in {wall:.0f} s", flush=True)
+    return out
+
+
+def rerun_survivors(t: dict, max_children: int) -> dict:
+    """Re-test only the last run's survivors (and undecided) against the current tests.
+
+    Adding tests cannot revive a killed mutant, so the other verdicts stand. The tests and the
+    test selection of ``work/`` are refreshed from the repo first; mutmut's named run resets the
+    verdicts it was not asked about, so they are restored from the previous results afterwards.
+    """
+    path, tests = t["path"], t["tests"]
+    work = WORK / slug(path)
+    prev_file = RESULTS / f"{slug(path)}.json"
+    if not prev_file.exists() or not (work / "mutants").is_dir():
+        raise SystemExit(f"{path}: no earlier run to re-check (run it first without --rerun-survivors)")
+    prev = json.loads(prev_file.read_text())
+    names = [k for k, s in prev["status"].items() if s not in KILLED]
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for dst in (work / "tests", work / "mutants" / "tests"):
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(REPO / "tests", dst, ignore=ignore)
+    block = mutmut_block(path, tests, t.get("deselect", []), t.get("isolation", "fork"))
+    for pp in (work / "pyproject.toml", work / "mutants" / "pyproject.toml"):
+        if pp.exists():
+            text = pp.read_text()
+            pp.write_text(text[:text.index("\n[tool.mutmut]")] + block)
+    print(f"mutmut: re-checking {len(names)} survivors of {path}", flush=True)
+    rc, wall = run_mutmut(work, max_children, names)
+    status = dict(prev["status"])
+    status.update({k: v for k, v in collect(work, path).items() if k in names})
+    out = {**prev, "tests": tests, "deselect": t.get("deselect", []), "mutmut_exit": rc, "status": status,
+           "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED]),
+           "note": (prev.get("note", "") + "; " if prev.get("note") else "")
+           + f"{len(names)} survivors re-checked against the current tests in {wall:.0f} s"}
+    prev_file.write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
+    k = sum(s in KILLED for s in status.values())
+    print(f"  {k}/{len(status)} killed ({100 * k / max(len(status), 1):.1f} %)", flush=True)
     return out
 
 
@@ -203,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-children", type=int, default=2)
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--collect-only", action="store_true", help="re-read the results of the last run in .cache/mutation")
+    ap.add_argument("--rerun-survivors", action="store_true",
+                    help="re-test only the last run's survivors against the current tests (after adding tests)")
     a = ap.parse_args(argv)
     if not a.report_only:
         chosen = [t for t in targets() if a.files is None or t["path"] in a.files]
@@ -210,7 +250,10 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             raise SystemExit(f"not in mutation/targets.toml: {sorted(unknown)}")
         for t in chosen:
-            run_file(t, a.max_children, a.collect_only)
+            if a.rerun_survivors:
+                rerun_survivors(t, a.max_children)
+            else:
+                run_file(t, a.max_children, a.collect_only)
     report()
     print(f"wrote {HERE / 'report.md'}")
     return 0
