@@ -63,7 +63,8 @@ def kabsch(src, dst, weights=None):
         weights: (...xN) non-negative, or None (uniform). All-zero weights give R = I-like garbage:
             callers pass at least 3 non-collinear weighted points.
     Returns:
-        R (...x3x3) proper rotation (det +1), t (...x3); same array type, dtype and device as src.
+        R (...x3x3) proper rotation (det +1), t (...x3); same array type and device as src, dtype
+        the promotion of src's and dst's (numpy: at least float32), e.g. float32 with float64 -> float64.
     """
     if src.shape != dst.shape or src.shape[-1] != 3:
         raise ValueError(f"kabsch needs src, dst (...xNx3) of equal shape, got {tuple(src.shape)}, "
