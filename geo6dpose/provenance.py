@@ -36,6 +36,15 @@ def hardware() -> dict:
     return {"cpu": cpu, "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "gpu": gpu}
 
 
+def hardware_label(cores: bool = False) -> str:
+    """``"Intel(R) Xeon(R) ..., NVIDIA H100"`` (``cores``: ``"... (2 cores, no GPU)"``): the
+    hardware a caption or a printed line names."""
+    hw = hardware()
+    if cores:
+        return f"{hw['cpu']} ({hw['cpu_count']} cores{', ' + hw['gpu'] if hw['gpu'] else ', no GPU'})"
+    return f"{hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}"
+
+
 @functools.lru_cache(maxsize=1)
 def git_revision() -> str | None:
     try:

@@ -43,11 +43,13 @@ def slug(path: str) -> str:
     return path.replace("/", "__").removesuffix(".py")
 
 
-def mutmut_block(path: str, tests: list[str], deselect: list[str] = (), isolation: str = "fork") -> str:
+def mutmut_block(t: dict) -> str:
+    """The ``[tool.mutmut]`` block of one targets.toml entry (path, tests, deselect, isolation)."""
     def arr(xs):
         return "[" + ", ".join(json.dumps(x) for x in xs) + "]"
 
-    extra = [a for d in deselect for a in ("--deselect", d)]
+    path, tests = t["path"], t["tests"]
+    extra = [a for d in t.get("deselect", []) for a in ("--deselect", d)]
     return "\n".join([
         "", "[tool.mutmut]",
         'source_paths = ["geo6dpose"]',
@@ -59,23 +61,30 @@ def mutmut_block(path: str, tests: list[str], deselect: list[str] = (), isolatio
         # read as timeouts); single-threaded torch/numba (run_mutmut's env) keeps the fork safe.
         # "forkserver" (targets.toml `isolation`) for files whose tests render: an EGL context
         # inherited through fork hangs the child, and every hang read as a "timeout" kill.
-        f'process_isolation = "{isolation}"',
+        f'process_isolation = "{t.get("isolation", "fork")}"',
         "use_git_change_detection = false",
         "",
     ])
 
 
-def prepare(work: Path, path: str, tests: list[str], deselect: list[str] = (), isolation: str = "fork") -> None:
+_IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc")
+
+
+def copy_tests(dst: Path) -> None:
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(REPO / "tests", dst, ignore=_IGNORE)
+
+
+def prepare(work: Path, t: dict) -> None:
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    shutil.copytree(REPO / "geo6dpose", work / "geo6dpose", ignore=ignore)
-    shutil.copytree(REPO / "tests", work / "tests", ignore=ignore)
+    shutil.copytree(REPO / "geo6dpose", work / "geo6dpose", ignore=_IGNORE)
+    copy_tests(work / "tests")
     text = (REPO / "pyproject.toml").read_text()
     if "[tool.mutmut]" in text:
         raise SystemExit("pyproject.toml already has a [tool.mutmut] block: this script writes its own")
-    (work / "pyproject.toml").write_text(text + mutmut_block(path, tests, deselect, isolation))
+    (work / "pyproject.toml").write_text(text + mutmut_block(t))
 
 
 def run_mutmut(work: Path, max_children: int, names: list[str] = ()) -> tuple[int, float]:
@@ -130,7 +139,7 @@ def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
         prev = RESULTS / f"{slug(path)}.json"
         rc, wall = None, json.loads(prev.read_text())["wall_s"] if prev.exists() else float("nan")
     else:
-        prepare(work, path, tests, t.get("deselect", []), t.get("isolation", "fork"))
+        prepare(work, t)
         print(f"mutmut: {path} against {' '.join(tests)}", flush=True)
         rc, wall = run_mutmut(work, max_children)
     status = collect(work, path)
@@ -138,10 +147,14 @@ def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
            "wall_s": round(wall, 1), "mutmut_exit": rc,
            "mutmut_version": _mutmut_version(), "status": status,
            "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED])}
+    return save(out, wall)
+
+
+def save(out: dict, wall: float) -> dict:
+    """Write one file's results to mutation/results/ and print its killed fraction."""
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{slug(path)}.json").write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
-    n = len(status)
-    k = sum(s in KILLED for s in status.values())
+    (RESULTS / f"{slug(out['path'])}.json").write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
+    n, k = len(out["status"]), sum(s in KILLED for s in out["status"].values())
     print(f"  {k}/{n} killed ({100 * k / max(n, 1):.1f} %) in {wall:.0f} s", flush=True)
     return out
 
@@ -160,11 +173,9 @@ def rerun_survivors(t: dict, max_children: int) -> dict:
         raise SystemExit(f"{path}: no earlier run to re-check (run it first without --rerun-survivors)")
     prev = json.loads(prev_file.read_text())
     names = [k for k, s in prev["status"].items() if s not in KILLED]
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
     for dst in (work / "tests", work / "mutants" / "tests"):
-        shutil.rmtree(dst, ignore_errors=True)
-        shutil.copytree(REPO / "tests", dst, ignore=ignore)
-    block = mutmut_block(path, tests, t.get("deselect", []), t.get("isolation", "fork"))
+        copy_tests(dst)
+    block = mutmut_block(t)
     for pp in (work / "pyproject.toml", work / "mutants" / "pyproject.toml"):
         if pp.exists():
             text = pp.read_text()
@@ -177,10 +188,7 @@ def rerun_survivors(t: dict, max_children: int) -> dict:
            "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED]),
            "note": (prev.get("note", "") + "; " if prev.get("note") else "")
            + f"{len(names)} survivors re-checked against the current tests in {wall:.0f} s"}
-    prev_file.write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
-    k = sum(s in KILLED for s in status.values())
-    print(f"  {k}/{len(status)} killed ({100 * k / max(len(status), 1):.1f} %)", flush=True)
-    return out
+    return save(out, wall)
 
 
 def _mutmut_version() -> str:

@@ -75,14 +75,14 @@ def glue_keys(table: str) -> dict[str, str]:
     return {"chart": f"table{table}-chart", "table": f"table{table}", "caption": f"table{table}-caption"}
 
 
-def setup_lines(records: list[grid.RunRecord], sources: dict, subset: str, hw: dict) -> list[str]:
+def setup_lines(records: list[grid.RunRecord], sources: dict, subset: str) -> list[str]:
     """What a table page prints above its chart: our hardware beside the paper's, each data
     source, and how many of the table's runs were done here."""
     from geo6dpose.experiments import paper
+    from geo6dpose.provenance import hardware_label
 
-    gpu = f", {hw['gpu']}" if hw.get("gpu") else ", no GPU"
     done = sum(r.status == "done" for r in records)
-    return ([f"ours: {subset} subset on {hw['cpu']} ({hw['cpu_count']} cores{gpu}); "
+    return ([f"ours: {subset} subset on {hardware_label(cores=True)}; "
              f"paper: {paper.TABLE1['Geo6DPose']['gpu']} GPU"]
             + [f"data {name}: {s.label}; detections: {s.detections_label}" for name, s in sources.items()]
             + [f"{done} of {len(records)} runs done here; not run: {len(records) - done}"])
@@ -95,14 +95,12 @@ def glue_paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict,
     directives show them) and return the table. ``glue``: ``myst_nb.glue`` unless given (tests)."""
     import matplotlib.pyplot as plt
 
-    from geo6dpose.provenance import hardware
+    from geo6dpose.provenance import hardware_label
 
     if glue is None:
         from myst_nb import glue
-    hw = hardware()
-    print("\n".join(setup_lines(records, sources, subset, hw)))
-    fig, df, caption = paper_vs_ours(table, records, sources, subset,
-                                     f"{hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}", extra_columns)
+    print("\n".join(setup_lines(records, sources, subset)))
+    fig, df, caption = paper_vs_ours(table, records, sources, subset, hardware_label(), extra_columns)
     keys = glue_keys(table)
     glue(keys["chart"], fig, display=False)
     plt.close(fig)  # shown once, by the page's {glue:figure}, not again as this cell's output

@@ -340,6 +340,11 @@ def split_has_gt(src: DataSource) -> bool:
 NO_GT_SCORE = "no public GT: the CSV is scored by the BOP server"
 
 
+def fmt_number(v, digits=1) -> str:
+    """A table cell or log value: ``"-"`` for a missing number."""
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
 def run_targets(spec: RunSpec, ds, src: DataSource) -> list:
     """The BOP'19 targets a run evaluates (restricted to ``spec.objects``)."""
     return [t for t in ds.targets(src.targets_path) if spec.objects is None or t.obj_id in spec.objects]
@@ -399,7 +404,7 @@ def run(spec: RunSpec, src: DataSource, subset: str, results: Path, log=print) -
         scores = run_evaluation(src.root, src.name, "test", csv, targets_path=targets_path, out_dir=out,
                                 progress=False)
     rec = finish_run(spec, src, out, scores, info, len(targets), time.perf_counter() - t0)
-    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {f'{rec.ar:.1f}' if ds.has_gt and rec.ar is not None else NO_GT_SCORE}  {rec.time_per_image:.3f} s/img")
+    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {fmt_number(rec.ar) if ds.has_gt else NO_GT_SCORE}  {rec.time_per_image:.3f} s/img")
     return rec
 
 

@@ -8,11 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from geo6dpose.experiments import labels
-from geo6dpose.experiments.grid import NO_GT_SCORE, RunRecord, run_table
-
-
-def _fmt(v, digits=1) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
+from geo6dpose.experiments.grid import NO_GT_SCORE, RunRecord, fmt_number, run_table
 
 
 def table_rows(records: list[RunRecord]) -> list[dict]:
@@ -21,10 +17,10 @@ def table_rows(records: list[RunRecord]) -> list[dict]:
     for r in records:
         done = r.status == "done"
         rows.append({"row": r.spec.row, "dataset": r.spec.dataset, "protocol": r.spec.protocol,
-                     "backbone": r.spec.backbone, "AR (ours)": (_fmt(r.ar) if r.scores else NO_GT_SCORE) if done else r.status,
-                     "t s/img (ours)": _fmt(r.time_per_image, 3) if done else "", "images": r.n_images if done else "",
+                     "backbone": r.spec.backbone, "AR (ours)": (fmt_number(r.ar) if r.scores else NO_GT_SCORE) if done else r.status,
+                     "t s/img (ours)": fmt_number(r.time_per_image, 3) if done else "", "images": r.n_images if done else "",
                      "instances": r.n_instances if done else "",
-                     "AR (paper)": _fmt(r.spec.paper_ar), "t (paper)": _fmt(r.spec.paper_time, 2)})
+                     "AR (paper)": fmt_number(r.spec.paper_ar), "t (paper)": fmt_number(r.spec.paper_time, 2)})
     return rows
 
 
@@ -83,11 +79,10 @@ def table_ids(tables: str = "all") -> list[str]:
 def write_table(t: str, recs: list[RunRecord], out: Path, subset: str) -> None:
     """Render one table's records to ``out/tables/table{t}.{md,tex}`` (atomic writes)."""
     from geo6dpose.io import atomic_write
-    from geo6dpose.provenance import hardware
+    from geo6dpose.provenance import hardware_label
 
     rows = table_rows(recs)
-    hw = hardware()
-    cap = table_caption(t, subset, recs, f"{hw['cpu']}{', ' + hw['gpu'] if hw['gpu'] else ''}")
+    cap = table_caption(t, subset, recs, hardware_label())
     with atomic_write(Path(out) / "tables" / f"table{t}.md") as f:
         f.write(render_markdown(rows, cap))
     with atomic_write(Path(out) / "tables" / f"table{t}.tex") as f:
