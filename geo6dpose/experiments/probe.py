@@ -1,8 +1,9 @@
 """The estimator's intermediates per instance, for the ablation pages (Tables 5 and 6).
 
-:func:`probe_instance` runs the stages of :meth:`Geo6DPoseEstimator._estimate_instance` step for
-step with the same library functions (crop, backbone, PCA, mutual matching, template scores,
-top-k, RANSAC-Kabsch, WAE) and keeps what the estimator throws away: every template's score,
+:func:`probe_instance` calls the estimator's own stage methods (``crop``, ``describe_crops``,
+``scene_patches``, ``project_patches``, ``rank_templates``, ``hypotheses``, ``scene_cloud``,
+``alignment_errors``: what :meth:`Geo6DPoseEstimator._estimate_instance` calls, so the two cannot
+drift) and keeps what the estimator throws away: every template's score,
 every top-k hypothesis with its inlier count and both terms of its WAE (numerator = WAE x
 denominator, the denominator being :func:`geo6dpose.inference.wae.mask_support`). It has no
 fallback and no refiner; ``tests/test_probe.py`` checks that its WAE choice is the estimator's
@@ -19,9 +20,8 @@ import numpy as np
 import torch
 
 from geo6dpose.inference import crop as cropping
-from geo6dpose.inference.matching import match_layout, pack_flat, template_scores, top_k_templates
-from geo6dpose.inference.ransac import ransac_kabsch
-from geo6dpose.inference.wae import mask_support, select_hypothesis, weighted_alignment_error
+from geo6dpose.inference.matching import match_layout, pack_flat, template_scores
+from geo6dpose.inference.wae import mask_support, select_hypothesis
 
 
 @dataclass
@@ -67,25 +67,18 @@ class InstanceProbe:
 
 
 def scene_stage(est, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, obj_id: int, mask: np.ndarray):
-    """The estimator's crop, backbone and PCA of one instance: ``(crop camera, desc (N x D_pca)
-    unit-norm, use (g*g,) bool patches described, n_s, xyz (g*g x 3) patch points)``, or None for
-    an empty mask / no foreground patch."""
-    bb = est.backbone
-    g = bb.grid
-    db, obj = est.databases[obj_id], est.objects[obj_id]
+    """The estimator's crop, backbone and PCA of one instance (its own stage methods): ``(crop
+    camera, desc (N x D_pca) unit-norm, use (g*g,) bool patches described, n_s, xyz (g*g x 3)
+    patch points)``, or None for an empty mask / no foreground patch."""
     mask = np.asarray(mask, bool)
-    cam = cropping.crop_camera(K, mask, depth, obj.diameter, est.object_px, bb.input_size,
-                               est.surface_to_centre_mm(obj_id))
+    cam = est.crop(obj_id, mask, depth, K)
     if cam is None:
         return None
-    img = torch.from_numpy(cropping.warp(rgb, cam)[None]).permute(0, 3, 1, 2).to(est.device).float() / 255.0
-    feat = bb.extract(img, dtype=est.dtype if est.dtype == torch.bfloat16 else torch.float32)[0]
+    feat = est.describe_crops([cropping.warp(rgb, cam)])[0]
     use, n_s, xyz = est.scene_patches(cam, mask, depth, K)
     if not use.any():
         return None
-    idx = torch.from_numpy(np.nonzero(use)[0]).to(est.device)
-    desc = db.pca.project(feat.reshape(g * g, -1)[idx].float())
-    return cam, desc, use, n_s, xyz
+    return cam, est.project_patches(obj_id, feat, use), use, n_s, xyz
 
 
 _truncated: dict = {}
@@ -128,38 +121,27 @@ def probe_instance(est, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, obj_i
     valid hypothesis). Scores and rotation are None when the mask is empty or has no patch.
     """
     cfg = est.cfg
-    obj = est.objects[obj_id]
-    k = cfg.top_k if top_k is None else top_k
     mask = np.asarray(mask, bool)
     stage = scene_stage(est, rgb, depth, K, obj_id, mask) if stage is None else stage
     if stage is None:
         return None, None, None
     cam, desc, use, n_s, xyz = stage
-    layout, tpl = est.templates(obj_id)
-    match = match_layout(desc, layout, dtype=est.matching_dtype)
-    scores = template_scores(match, len(desc), cfg.gamma)
-    top = top_k_templates(scores, k)
-    scores_np = scores.float().cpu().numpy()
+    ranking = est.rank_templates(obj_id, desc, top_k)
+    scores_np = ranking.scores.float().cpu().numpy()
     if n_s < cfg.min_scene_points or not ransac:
         return scores_np, cam.R_crop_from_cam, None
-    dst = torch.from_numpy(xyz[np.nonzero(use)[0]]).to(est.device)
-    nn = match.scene_to_template[top].clamp_min(0)
-    src = torch.gather(tpl.points_model[top], 1, nn[..., None].expand(-1, -1, 3))
-    valid = match.mutual[top]
-    tau = cfg.tau_diameter_fraction * obj.diameter
-    hyp = ransac_kabsch(src, dst[None].expand(len(top), -1, -1), valid, tau, iterations=cfg.ransac_iterations,
-                        min_inliers=cfg.min_inliers, seed=cfg.seed, refit=cfg.refit_inliers)
-    if not bool(torch.as_tensor(hyp.valid).any()):
+    hyps = est.hypotheses(obj_id, ranking, use, xyz)
+    if not bool(torch.as_tensor(hyps.ransac.valid).any()):
         return scores_np, cam.R_crop_from_cam, None
-    cloud = cropping.scene_cloud(mask, depth, K, max_points=4000, seed=cfg.seed)
-    T = torch.as_tensor(hyp.T_scene_from_model).cpu().numpy().astype(np.float64)
-    src_np, valid_np = src.cpu().numpy(), valid.cpu().numpy()
-    wae = weighted_alignment_error(T, src_np, valid_np, cloud, obj.model_points, mask, K)
+    cloud = est.scene_cloud(mask, depth, K)
+    wae = est.alignment_errors(obj_id, hyps, cloud, mask, K)
+    T = torch.as_tensor(hyps.ransac.T_scene_from_model).cpu().numpy().astype(np.float64)
+    obj = est.objects[obj_id]
     den = mask_support(T, np.asarray(obj.model_points, np.float64), mask, np.asarray(K, np.float64))
     num = np.where(np.isfinite(wae), wae * den, np.inf)  # WAE = num / den (wae.py): undo the division
-    probe = InstanceProbe(0, 0, obj_id, None, cam.R_crop_from_cam, scores_np, top.cpu().numpy(), T,
-                          torch.as_tensor(hyp.n_inliers).cpu().numpy(), torch.as_tensor(hyp.valid).cpu().numpy(),
-                          num, den, n_s)
+    probe = InstanceProbe(0, 0, obj_id, None, cam.R_crop_from_cam, scores_np, ranking.top.cpu().numpy(), T,
+                          torch.as_tensor(hyps.ransac.n_inliers).cpu().numpy(),
+                          torch.as_tensor(hyps.ransac.valid).cpu().numpy(), num, den, n_s)
     return scores_np, cam.R_crop_from_cam, probe
 
 

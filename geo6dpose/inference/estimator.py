@@ -40,6 +40,37 @@ from geo6dpose.onboarding.database import TemplateDatabase
 STAGES = ("crop", "backbone", "pca", "matching", "ransac", "wae", "refine")
 FALLBACK_SCORE_SCALE = 1e-3  # fallback score = this x the best template's score (<= 1)
 GEOMETRIC_SCORE_FLOOR = 2e-3  # every geometric estimate scores at least this
+SCENE_CLOUD_POINTS = 4000  # the WAE's scene cloud: a seeded subsample of the masked depth
+
+
+@dataclass
+class TemplateRanking:
+    """The templates of one object ranked against one crop (V templates, k = top-k).
+
+    Attributes:
+        match: the mutual-NN result (:func:`geo6dpose.inference.matching.match_layout`).
+        scores: (V,) template scores.  top: (k,) template indices that reach RANSAC, best first.
+    """
+
+    match: object
+    scores: torch.Tensor
+    top: torch.Tensor
+
+
+@dataclass
+class Hypotheses:
+    """RANSAC-Kabsch on the top-k templates' correspondences (N = described scene patches).
+
+    Attributes:
+        src: (k x N x 3) model-frame template points matched to each scene patch (mm).
+        valid: (k x N) bool, mutual matches.  ransac: :class:`geo6dpose.inference.ransac` result
+        (``T_scene_from_model (k x 4 x 4)``, ``n_inliers``, ``valid``).  tau: inlier threshold (mm).
+    """
+
+    src: torch.Tensor
+    valid: torch.Tensor
+    ransac: object
+    tau: float
 
 
 @dataclass(frozen=True)
@@ -186,22 +217,11 @@ class Geo6DPoseEstimator:
         canon = prepare_inputs(rgb, depth, K, instances, known)
         rgb, depth, K, instances = canon.rgb, canon.depth, canon.K, canon.instances
         clock = _Clock(self.device)
-        S = self.backbone.input_size
         t = time.perf_counter()
-        crops, images = [], []
-        for inst in instances:
-            obj = self.objects[inst.obj_id]
-            mask = np.asarray(inst.mask, bool)
-            cam = cropping.crop_camera(K, mask, depth, obj.diameter, self.object_px, S,
-                                       self.surface_to_centre_mm(inst.obj_id))
-            crops.append(cam)
-            if cam is not None:
-                images.append(cropping.warp(rgb, cam))
+        crops = [self.crop(inst.obj_id, inst.mask, depth, K) for inst in instances]
+        images = [cropping.warp(rgb, cam) for cam in crops if cam is not None]
         t = clock("crop", t)
-        feats = None
-        if images:
-            batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).to(self.device).float() / 255.0
-            feats = self.backbone.extract(batch, dtype=self.dtype if self.dtype == torch.bfloat16 else torch.float32)
+        feats = self.describe_crops(images) if images else None
         t = clock("backbone", t)
         poses, b = [], 0
         for inst, cam in zip(instances, crops):
@@ -211,6 +231,19 @@ class Geo6DPoseEstimator:
             poses.append(self._estimate_instance(inst, cam, feats[b], depth, K, clock))
             b += 1
         return ImageResult(poses, time.perf_counter() - t_start, clock.t, canon.depth_report)
+
+    def crop(self, obj_id: int, mask: np.ndarray, depth, K):
+        """The virtual crop camera of one instance (:func:`geo6dpose.inference.crop.crop_camera`), or
+        None for an empty mask."""
+        obj = self.objects[obj_id]
+        return cropping.crop_camera(K, np.asarray(mask, bool), depth, obj.diameter, self.object_px,
+                                    self.backbone.input_size, self.surface_to_centre_mm(obj_id))
+
+    def describe_crops(self, images: list[np.ndarray]) -> torch.Tensor:
+        """Backbone features of crops ``images`` (each ``S x S x 3`` uint8, :func:`cropping.warp`),
+        in one pass: ``(B x g x g x D)``."""
+        batch = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).to(self.device).float() / 255.0
+        return self.backbone.extract(batch, dtype=self.dtype if self.dtype == torch.bfloat16 else torch.float32)
 
     def scene_patches(self, cam, mask: np.ndarray, depth, K) -> tuple[np.ndarray, int, np.ndarray]:
         """The crop's patches to describe: ``(use (g*g,) bool, N_s, xyz (g*g x 3) camera-frame points)``.
@@ -226,34 +259,37 @@ class Geo6DPoseEstimator:
         n_s = int(keep.sum())
         return (keep if n_s >= self.cfg.min_scene_points else fg), n_s, xyz
 
-    def _estimate_instance(self, inst: InstanceInput, cam, feat: torch.Tensor, depth, K, clock) -> PoseResult:
-        cfg, g = self.cfg, self.backbone.grid
-        db, obj = self.databases[inst.obj_id], self.objects[inst.obj_id]
-        mask = np.asarray(inst.mask, bool)
-        t = time.perf_counter()
-        use, n_s, xyz = self.scene_patches(cam, mask, depth, K)
-        t = clock("crop", t)
-        if not use.any():
-            return self._fallback(inst, cam, None, -1, n_s, "no foreground patch in the crop", depth, K)
+    def project_patches(self, obj_id: int, feat: torch.Tensor, use: np.ndarray) -> torch.Tensor:
+        """The described patches ``use (g*g,)`` of one crop's features ``feat (g x g x D)`` in the
+        object's PCA space: ``(N x D_pca)``, unit-norm."""
+        g = self.backbone.grid
         idx = torch.from_numpy(np.nonzero(use)[0]).to(self.device)
-        desc = db.pca.project(feat.reshape(g * g, -1)[idx].float())
-        t = clock("pca", t)
-        layout, tpl = self.templates(inst.obj_id)
+        return self.databases[obj_id].pca.project(feat.reshape(g * g, -1)[idx].float())
+
+    def rank_templates(self, obj_id: int, desc: torch.Tensor, top_k: int | None = None) -> TemplateRanking:
+        """Mutual nearest neighbours of the scene descriptors ``desc (N x D_pca)`` against every
+        template of the object, the template scores and the top-k (``top_k`` overrides the config's)."""
+        cfg = self.cfg
+        k = cfg.top_k if top_k is None else top_k
+        layout, _ = self.templates(obj_id)
         # both sides are unit-norm already (PCAProjection.project normalises)
         match = match_layout(desc, layout, dtype=self.matching_dtype)
-        scores = template_scores(match, len(idx), cfg.gamma)
+        scores = template_scores(match, len(desc), cfg.gamma)
         if cfg.dense_prefilter_k:
             # Table 5's dense pre-filter: rank by mean best similarity of every scene patch
             # (no mutual check) first, then by the sparse score among the survivors.
             dense = match.similarity.float().mean(1)
             keep = top_k_templates(dense, cfg.dense_prefilter_k)
-            top = keep[top_k_templates(scores[keep], cfg.top_k)]
+            top = keep[top_k_templates(scores[keep], k)]
         else:
-            top = top_k_templates(scores, cfg.top_k)
-        t = clock("matching", t)
-        if n_s < cfg.min_scene_points:
-            return self._fallback(inst, cam, db, int(top[0]), n_s,
-                                  f"{n_s} valid scene points < {cfg.min_scene_points}", depth, K, float(scores[top[0]]))
+            top = top_k_templates(scores, k)
+        return TemplateRanking(match, scores, top)
+
+    def hypotheses(self, obj_id: int, ranking: TemplateRanking, use: np.ndarray, xyz: np.ndarray) -> Hypotheses:
+        """RANSAC-Kabsch on the 3D-3D correspondences of each top-k template (one batched call)."""
+        cfg, obj = self.cfg, self.objects[obj_id]
+        _, tpl = self.templates(obj_id)
+        top, match = ranking.top, ranking.match
         dst = torch.from_numpy(xyz[np.nonzero(use)[0]]).to(self.device)  # (N_s x 3) camera frame
         nn = match.scene_to_template[top].clamp_min(0)  # (k x N_s); -1 = empty template, never mutual
         src = torch.gather(tpl.points_model[top], 1, nn[..., None].expand(-1, -1, 3))  # (k x N_s x 3)
@@ -262,19 +298,50 @@ class Geo6DPoseEstimator:
         tau = cfg.tau_diameter_fraction * obj.diameter
         hyp = ransac_kabsch(src, dst_k, valid, tau, iterations=cfg.ransac_iterations, min_inliers=cfg.min_inliers,
                             seed=cfg.seed, refit=cfg.refit_inliers)
+        return Hypotheses(src, valid, hyp, tau)
+
+    def scene_cloud(self, mask: np.ndarray, depth, K) -> np.ndarray:
+        """The masked depth as a seeded point cloud of at most :data:`SCENE_CLOUD_POINTS` (mm, camera frame)."""
+        return cropping.scene_cloud(mask, depth, K, max_points=SCENE_CLOUD_POINTS, seed=self.cfg.seed)
+
+    def alignment_errors(self, obj_id: int, hyps: Hypotheses, cloud: np.ndarray, mask: np.ndarray, K) -> np.ndarray:
+        """``(k,)`` Weighted Alignment Error of every hypothesis (mm; inf where undefined)."""
+        obj = self.objects[obj_id]
+        T = torch.as_tensor(hyps.ransac.T_scene_from_model)
+        if self.device.type == "cpu":  # the KD-tree path (numpy) is the fast one on CPU
+            return weighted_alignment_error(T.numpy(), hyps.src.numpy(), hyps.valid.numpy(), cloud, obj.model_points,
+                                            mask, K)
+        dev = self.device  # stay on the device: chunked torch nearest neighbours
+        return weighted_alignment_error(T, hyps.src, hyps.valid, torch.from_numpy(cloud).to(dev),
+                                        torch.from_numpy(obj.model_points).to(dev), torch.from_numpy(mask).to(dev),
+                                        torch.as_tensor(K, device=dev))
+
+    def _estimate_instance(self, inst: InstanceInput, cam, feat: torch.Tensor, depth, K, clock) -> PoseResult:
+        cfg = self.cfg
+        db, obj = self.databases[inst.obj_id], self.objects[inst.obj_id]
+        mask = np.asarray(inst.mask, bool)
+        t = time.perf_counter()
+        use, n_s, xyz = self.scene_patches(cam, mask, depth, K)
+        t = clock("crop", t)
+        if not use.any():
+            return self._fallback(inst, cam, None, -1, n_s, "no foreground patch in the crop", depth, K)
+        desc = self.project_patches(inst.obj_id, feat, use)
+        t = clock("pca", t)
+        ranking = self.rank_templates(inst.obj_id, desc)
+        top, scores = ranking.top, ranking.scores
+        t = clock("matching", t)
+        if n_s < cfg.min_scene_points:
+            return self._fallback(inst, cam, db, int(top[0]), n_s,
+                                  f"{n_s} valid scene points < {cfg.min_scene_points}", depth, K, float(scores[top[0]]))
+        hyps = self.hypotheses(inst.obj_id, ranking, use, xyz)
+        hyp, src, valid, tau = hyps.ransac, hyps.src, hyps.valid, hyps.tau
         t = clock("ransac", t)
         if not bool(torch.as_tensor(hyp.valid).any()):
             return self._fallback(inst, cam, db, int(top[0]), n_s, f"no hypothesis with >= {cfg.min_inliers} inliers",
                                   depth, K, float(scores[top[0]]))
-        cloud = cropping.scene_cloud(mask, depth, K, max_points=4000, seed=cfg.seed)
+        cloud = self.scene_cloud(mask, depth, K)
+        wae = self.alignment_errors(inst.obj_id, hyps, cloud, mask, K)
         T = torch.as_tensor(hyp.T_scene_from_model)
-        if self.device.type == "cpu":  # the KD-tree path (numpy) is the fast one on CPU
-            wae = weighted_alignment_error(T.numpy(), src.numpy(), valid.numpy(), cloud, obj.model_points, mask, K)
-        else:  # stay on the device: chunked torch nearest neighbours
-            dev = self.device
-            wae = weighted_alignment_error(T, src, valid, torch.from_numpy(cloud).to(dev),
-                                           torch.from_numpy(obj.model_points).to(dev), torch.from_numpy(mask).to(dev),
-                                           torch.as_tensor(K, device=dev))
         best = select_hypothesis(wae, torch.as_tensor(hyp.n_inliers).cpu().numpy(),
                                  torch.as_tensor(hyp.valid).cpu().numpy(), cfg.selector)
         t = clock("wae", t)
