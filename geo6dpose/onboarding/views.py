@@ -21,19 +21,39 @@ from geo6dpose.errors import ConfigError
 from geo6dpose.geometry import look_at_rotation
 
 
+def _is_number(x) -> bool:
+    """A real number (Python or numpy), not a bool or a string."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
 def num_directions(alpha_deg: float) -> int:
-    """Directions on the sphere for angular spacing ``alpha_deg``: floor(4 pi / alpha^2)."""
-    if not 0 < alpha_deg <= 180:
-        raise ConfigError(f"alpha_deg must be in (0, 180], got {alpha_deg}")
-    return max(1, math.floor(4 * math.pi / math.radians(alpha_deg) ** 2))
+    """Directions on the sphere for angular spacing ``alpha_deg``: floor(4 pi / alpha^2), at least 1.
+
+    Raises ConfigError unless alpha is a number of degrees in (0, 180] whose count is finite.
+    """
+    # ``not 0 < a <= 180`` is also true for NaN (every comparison with NaN is false)
+    if not (_is_number(alpha_deg) and 0 < alpha_deg <= 180):
+        raise ConfigError(f"alpha_deg must be a number of degrees in (0, 180], got {alpha_deg!r}")
+    cap = math.radians(alpha_deg) ** 2  # underflows to 0 for alpha below ~1e-160 deg
+    if cap == 0.0 or not math.isfinite(4 * math.pi / cap):
+        raise ConfigError(f"alpha_deg {alpha_deg!r} is too small: 4 pi / alpha^2 directions overflow")
+    return max(1, math.floor(4 * math.pi / cap))
 
 
 def num_inplane(delta_deg: float) -> int:
-    """In-plane rotations for a step of ``delta_deg``; delta must divide 360."""
-    n = 360.0 / delta_deg if delta_deg > 0 else 0
-    if delta_deg <= 0 or abs(n - round(n)) > 1e-9:
-        raise ConfigError(f"delta_deg must divide 360, got {delta_deg}")
-    return int(round(n))
+    """In-plane rotations for a step of ``delta_deg``: 360 / delta, at least 1.
+
+    Raises ConfigError unless delta is a finite step in (0, 360] that divides 360 (to 1e-9). The
+    range check comes first: NaN fails every comparison and a huge step (3.6e11) gives
+    360 / delta ~ 1e-9, which the divisibility test alone would round to 0 rotations.
+    """
+    if not (_is_number(delta_deg) and 0 < delta_deg <= 360):
+        raise ConfigError(f"delta_deg must be a number of degrees in (0, 360], got {delta_deg!r}")
+    n = 360.0 / delta_deg
+    k = round(n)
+    if k < 1 or abs(n - k) > 1e-9:
+        raise ConfigError(f"delta_deg must divide 360, got {delta_deg!r}")
+    return int(k)
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
