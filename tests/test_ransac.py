@@ -524,3 +524,51 @@ def test_torch_seed_reproducible_and_independent_of_global_rng():
     torch.manual_seed(7)
     d = ransac_kabsch(src, dst, valid, 5.0, iterations=10, seed=3, **kw)
     np.testing.assert_array_equal(c.T_scene_from_model, d.T_scene_from_model)
+
+
+@pytest.mark.parametrize("dtype,tiny", [(np.float32, 1e-40), (np.float64, 1e-320)])
+def test_kabsch_subnormal_weights_give_the_uniform_fit(dtype, tiny, device):
+    """Weights only matter through their ratios: equal subnormal weights (their sum is below
+    finfo.tiny, where the normalisation used to clamp) are the uniform fit (scipy, float64)."""
+    rng = np.random.default_rng(14)
+    R_true = Rotation.random(random_state=3).as_matrix()
+    src = rng.normal(0, 40, (10, 3))
+    dst = src @ R_true.T + np.array([100.0, 100.0, 100.0]) + rng.normal(0, 0.5, (10, 3))
+    s, d = src.astype(dtype), dst.astype(dtype)
+    R_ref, t_ref = _scipy_fit(s.astype(np.float64), d.astype(np.float64))  # uniform weights
+    w = np.full(10, tiny, dtype)
+    assert 0 < w[0] < np.finfo(dtype).tiny  # subnormal indeed
+    tol_R, tol_t = (1e-5, 1e-3) if dtype == np.float32 else (1e-9, 1e-7)
+    R, t = kabsch(s, d, w)
+    np.testing.assert_allclose(R, R_ref, atol=tol_R)
+    np.testing.assert_allclose(t, t_ref, atol=tol_t)
+    tdt = torch.float32 if dtype == np.float32 else torch.float64
+    Rt, tt = kabsch(torch.tensor(s, device=device), torch.tensor(d, device=device), torch.tensor(w, device=device))
+    Rr, tr = roma.rigid_points_registration(torch.tensor(s, dtype=torch.float64), torch.tensor(d, dtype=torch.float64))
+    assert Rt.dtype == tdt
+    np.testing.assert_allclose(Rt.cpu().double().numpy(), Rr.numpy(), atol=tol_R * 10)
+    np.testing.assert_allclose(tt.cpu().double().numpy(), tr.numpy(), atol=tol_t * 10)
+    # non-uniform subnormal weights: the fit of the same ratios at normal scale
+    w2 = (np.arange(1, 11) * tiny).astype(dtype)
+    R2, t2 = kabsch(s, d, w2)
+    R2_ref, t2_ref = _scipy_fit(s.astype(np.float64), d.astype(np.float64), w2.astype(np.float64) / w2.max())
+    np.testing.assert_allclose(R2, R2_ref, atol=tol_R)
+    np.testing.assert_allclose(t2, t2_ref, atol=tol_t)
+
+
+def test_kabsch_numpy_float32_is_the_float64_fit_rounded_once():
+    """numpy computes in float64: float32 points metres from the origin give the float64 fit of
+    those very float32 values (scipy), rounded to float32 (a few ulp), not float32 arithmetic's
+    accumulated error."""
+    rng = np.random.default_rng(15)
+    R_true = Rotation.random(random_state=4).as_matrix()
+    src = rng.normal(0, 30, (200, 3)) + np.array([3000.0, -2000.0, 5000.0])
+    dst = src @ R_true.T + np.array([100.0, 200.0, 1500.0]) + rng.normal(0, 1, (200, 3))
+    s, d = src.astype(np.float32), dst.astype(np.float32)
+    w = rng.uniform(0.1, 2.0, 200).astype(np.float32)
+    for weights in (None, w):
+        R_ref, t_ref = _scipy_fit(s.astype(np.float64), d.astype(np.float64), weights)
+        R, t = kabsch(s, d, weights)
+        assert R.dtype == np.float32 and t.dtype == np.float32
+        np.testing.assert_allclose(R, R_ref, atol=3e-7, rtol=0)
+        np.testing.assert_allclose(t, t_ref, rtol=3e-7, atol=2e-4)  # |t| ~ 1e3-1e4 mm: 1-3 float32 ulp

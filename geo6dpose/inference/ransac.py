@@ -60,18 +60,28 @@ def kabsch(src, dst, weights=None):
 
     Args:
         src, dst: (...xNx3) corresponding points, numpy or torch.
-        weights: (...xN) non-negative, or None (uniform). All-zero weights give R = I-like garbage:
-            callers pass at least 3 non-collinear weighted points.
+        weights: (...xN) non-negative, or None (uniform); only their ratios matter, at any scale
+            (subnormal weights such as 1e-40 give the same fit as ones). All-zero weights give
+            R = I-like garbage: callers pass at least 3 non-collinear weighted points.
     Returns:
         R (...x3x3) proper rotation (det +1), t (...x3); same array type and device as src, dtype
         the promotion of src's and dst's (numpy: at least float32), e.g. float32 with float64 -> float64.
+        numpy computes in float64 whatever the dtype (the fit is the float64 fit of the given values,
+        rounded once to the result dtype); torch computes in src's dtype (GPU batches stay float32).
     """
     if src.shape != dst.shape or src.shape[-1] != 3:
         raise ValueError(f"kabsch needs src, dst (...xNx3) of equal shape, got {tuple(src.shape)}, "
                          f"{tuple(dst.shape)}")
     if isinstance(src, torch.Tensor):
-        w = torch.ones(src.shape[:-1], dtype=src.dtype, device=src.device) if weights is None \
-            else weights.to(src.dtype)
+        if weights is None:
+            w = torch.ones(src.shape[:-1], dtype=src.dtype, device=src.device)
+        else:
+            # Divide by the largest weight first, in the weights' own dtype: the sum of tiny
+            # weights is no longer below finfo.tiny (where the clamp below would skew the mean)
+            # and tiny float64 weights do not flush to 0 when cast to a float32 src.
+            w = weights if weights.is_floating_point() else weights.to(src.dtype)
+            top = w.amax(-1, keepdim=True)
+            w = (w / torch.where(top > 0, top, torch.ones_like(top))).to(src.dtype)
         w = (w / w.sum(-1, keepdim=True).clamp_min(torch.finfo(src.dtype).tiny))[..., None]
         mu_s, mu_d = (w * src).sum(-2), (w * dst).sum(-2)
         H = (src - mu_s[..., None, :]).transpose(-1, -2) @ (w * (dst - mu_d[..., None, :]))
@@ -83,15 +93,23 @@ def kabsch(src, dst, weights=None):
         return R, mu_d - (R @ mu_s[..., None])[..., 0]
     src, dst = np.asarray(src), np.asarray(dst)
     dt = np.result_type(src.dtype, dst.dtype, np.float32)
-    w = np.ones(src.shape[:-1], dt) if weights is None else np.asarray(weights, dt)
-    w = (w / np.maximum(w.sum(-1, keepdims=True), np.finfo(dt).tiny))[..., None]
-    mu_s, mu_d = (w * src).sum(-2), (w * dst).sum(-2)
-    H = np.swapaxes(src - mu_s[..., None, :], -1, -2) @ (w * (dst - mu_d[..., None, :]))
+    # float64 throughout: numpy's fits are small (tests, references), and one rounding at the end
+    # keeps float32 points metres from the origin as exact as their values allow.
+    s64, d64 = src.astype(np.float64), dst.astype(np.float64)
+    if weights is None:
+        w = np.ones(src.shape[:-1], np.float64)
+    else:  # scale-safe, as in the torch branch: ratios to the largest weight
+        w = np.asarray(weights, np.float64)
+        top = w.max(-1, keepdims=True)
+        w = w / np.where(top > 0, top, 1.0)
+    w = (w / np.maximum(w.sum(-1, keepdims=True), np.finfo(np.float64).tiny))[..., None]
+    mu_s, mu_d = (w * s64).sum(-2), (w * d64).sum(-2)
+    H = np.swapaxes(s64 - mu_s[..., None, :], -1, -2) @ (w * (d64 - mu_d[..., None, :]))
     U, _, Vh = np.linalg.svd(H)
     V = np.swapaxes(Vh, -1, -2).copy()
     V[..., 2] *= np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))[..., None]
-    R = (V @ np.swapaxes(U, -1, -2)).astype(dt)
-    return R, (mu_d - (R @ mu_s[..., None])[..., 0]).astype(dt)
+    R = V @ np.swapaxes(U, -1, -2)
+    return R.astype(dt), (mu_d - (R @ mu_s[..., None])[..., 0]).astype(dt)
 
 
 # ----------------------------------------------------------------------------------- numba
