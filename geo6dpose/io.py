@@ -1,4 +1,4 @@
-"""Small file helpers: atomic writes and JSON reading with errors that name the file.
+"""Small file helpers: atomic writes, PNG and JSON files, file digests; errors name the file.
 
 Every output of the project is written through :func:`atomic_write` (temp file in the same
 folder, then ``os.replace``) so a crash never leaves a half-written file behind.
@@ -6,12 +6,15 @@ folder, then ``os.replace``) so a crash never leaves a half-written file behind.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
+
+import numpy as np
 
 from geo6dpose.errors import DataError
 
@@ -84,6 +87,47 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         f.write(data)
 
 
+def file_digest(path: str | Path) -> str:
+    """The first 16 hex digits of the SHA-256 of a file's bytes (read in 1 MiB chunks).
+
+    The digest that keys caches on a model or mesh file (``meta.json``'s ``model_digest``,
+    ``object.json``'s ``mesh_digest``): changing the digest's length re-keys every cache.
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def write_png(path: str | Path, image, *, compression: int | None = None) -> Path:
+    """Write ``image`` to the PNG ``path`` atomically; returns ``path`` as a Path.
+
+    Args:
+        image: ``(HxWx3) uint8`` RGB (stored as PNG's RGB: OpenCV's BGR order is handled here),
+            or ``(HxW)`` uint8 / uint16 (masks, gray images, 16-bit depth).
+        compression: zlib level 0-9; None = OpenCV's default. The bytes depend on it, so a
+            dataset builder that promises byte-identical re-runs fixes it.
+
+    Raises:
+        DataError naming ``path``: an array PNG cannot hold as it is (other shapes or dtypes,
+        which OpenCV would silently cast to 8 bit), or a failed encode.
+    """
+    import cv2  # here, not at the top: most users of this module never touch an image
+
+    a = np.ascontiguousarray(image)
+    if a.dtype not in (np.uint8, np.uint16) or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)) or not a.size:
+        raise DataError(path, f"cannot write a {a.dtype} array of shape {a.shape} as PNG "
+                              f"(expected HxW or HxWx3, uint8 or uint16)")
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    ok, png = cv2.imencode(".png", a, [] if compression is None else [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    if not ok:
+        raise DataError(path, "cannot encode the image as PNG")
+    atomic_write_bytes(path, png.tobytes())
+    return Path(path)
+
+
 def write_json(path: str | Path, obj: Any, indent: int | None = 2) -> None:
     """Write JSON atomically (sorted keys are not imposed: the caller's order is kept)."""
     with atomic_write(path, "w") as f:
@@ -114,8 +158,7 @@ def read_image(path: str | Path, flags: int | None = None):
     checked for its final IEND chunk first: an interrupted copy or download otherwise fails
     inside libpng, which prints its own message to stderr next to ours.
     """
-    import cv2
-    import numpy as np
+    import cv2  # as in write_png
 
     path = Path(path)
     try:

@@ -36,8 +36,10 @@ import cv2
 import numpy as np
 from tqdm.auto import tqdm
 
+from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.errors import DataError
-from geo6dpose.io import atomic_folder, read_json, write_json
+from geo6dpose.geometry import make_transform
+from geo6dpose.io import atomic_folder, read_json, write_json, write_png
 from geo6dpose.synthetic import DepthNoise, add_depth_noise
 
 SCENE = 2
@@ -45,6 +47,7 @@ LABEL = "LM-O real RGB, rendered depth"  # the one label every use of this data 
 SCENE_FILES = ("scene_camera.json", "scene_gt.json", "scene_gt_info.json")
 MODEL_DIRS = ("models", "models_eval")
 BUILD_VERSION = 1  # bump when the output bytes change for the same inputs
+PNG_COMPRESSION = 3  # zlib level of the depth PNGs, fixed: re-runs are byte-identical
 
 
 @dataclass(frozen=True)
@@ -83,18 +86,9 @@ def _dump(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2))
 
 
-def _png16(path: Path, depth_mm: np.ndarray) -> None:
-    """uint16 PNG, fixed compression (byte-identical for identical pixels)."""
-    d = np.clip(np.rint(depth_mm), 0, 65535).astype(np.uint16)
-    if not cv2.imwrite(str(path), d, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise DataError(path, "could not write the depth PNG")
-
-
 def rendered_depth(renderer, meshes: dict, gts: list[dict], K: np.ndarray, width: int, height: int,
                    model: RenderedDepthModel, im_id: int) -> np.ndarray:
     """(HxW) float32 noisy depth (mm, 0 = none) of the annotated objects ``gts`` (scene_gt entries)."""
-    from geo6dpose.geometry import make_transform
-
     T = [make_transform(np.asarray(g["cam_R_m2c"], float).reshape(3, 3), np.asarray(g["cam_t_m2c"], float))
          for g in gts]
     clean = renderer.render([meshes[int(g["obj_id"])] for g in gts], np.stack(T), K, width=width, height=height,
@@ -118,8 +112,7 @@ def build_lmo_rgb(shared_root: str | Path, out_root: str | Path, images: list[in
         the dataset folder. An existing folder built from the same inputs (``provenance.json``
         key) is kept as it is; otherwise it is rebuilt beside and renamed into place.
     """
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.render import Renderer
+    from geo6dpose.render import Renderer  # pyrender / OpenGL: heavy, needed by builds only
 
     lmo, rgb_dir = source_paths(shared_root)
     have = available_images(shared_root)
@@ -165,7 +158,8 @@ def build_lmo_rgb(shared_root: str | Path, out_root: str | Path, images: list[in
                 if renderer is None:
                     renderer = Renderer(w, h)
                 depth = rendered_depth(renderer, meshes, scene["scene_gt.json"][str(im)], K, w, h, model, im)
-                _png16(scene_out / "depth" / name, depth / float(cam.get("depth_scale", 1.0)))
+                raw = np.clip(np.rint(depth / float(cam.get("depth_scale", 1.0))), 0, 65535).astype(np.uint16)
+                write_png(scene_out / "depth" / name, raw, compression=PNG_COMPRESSION)
         finally:
             if renderer is not None:
                 renderer.close()

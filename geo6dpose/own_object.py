@@ -17,6 +17,7 @@ import numpy as np
 
 from geo6dpose.errors import ConfigError, DataError
 from geo6dpose.inference.inputs import InputError
+from geo6dpose.io import write_png  # noqa: F401 (re-exported: notebook 14 imports it from here)
 from geo6dpose.mesh import Mesh, load_ply, mesh_diameter
 
 #: Millimetres per mesh unit.
@@ -323,20 +324,6 @@ def overlay_image(rgb: np.ndarray, mesh: Mesh, poses: list[np.ndarray], K: np.nd
     z = max((float(T[2, 3]) for T in poses), default=1000.0)
     with Renderer(W, H, znear=min(10.0, 0.05 * d), zfar=max(10000.0, 2 * z + 10 * d)) as r:
         return pose_overlay(img, [mesh] * len(poses), list(poses), K, r, colors=colors)
-
-
-def write_png(path: str | Path, rgb: np.ndarray) -> Path:
-    """``rgb (HxWx3 uint8)`` (or a 2D / uint16 array) to a PNG, atomically."""
-    import cv2
-
-    from geo6dpose.io import atomic_write_bytes
-
-    a = np.ascontiguousarray(rgb)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(a, cv2.COLOR_RGB2BGR) if a.ndim == 3 else a)
-    if not ok:
-        raise DataError(path, "cannot encode the image as PNG")
-    atomic_write_bytes(path, png.tobytes())
-    return Path(path)
 
 
 # ------------------------------------------------------------------------------ an example scene

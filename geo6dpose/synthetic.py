@@ -33,7 +33,7 @@ import numpy as np
 
 from geo6dpose.errors import ConfigError, DataError
 from geo6dpose.geometry import look_at_rotation, make_transform, project, transform_points
-from geo6dpose.io import atomic_write_bytes, read_json, write_json
+from geo6dpose.io import atomic_write_bytes, read_json, write_json, write_png
 from geo6dpose.mesh import Mesh, load_ply
 
 # ------------------------------------------------------------------------------ configuration
@@ -290,7 +290,7 @@ def write_ply(path: str | Path, mesh: Mesh) -> None:
     face["idx"] = mesh.faces
     atomic_write_bytes(path, ("\n".join(header) + "\n").encode() + vert.tobytes() + face.tobytes())
     if textured:
-        _png(path.with_suffix(".png"), np.ascontiguousarray(mesh.texture[..., :3]))
+        write_png(path.with_suffix(".png"), np.ascontiguousarray(mesh.texture[..., :3]))
 
 
 def write_models(models_dir: str | Path, meshes: dict[int, Mesh],
@@ -570,17 +570,6 @@ def _mask_box(mask: np.ndarray) -> list[int]:
 # ------------------------------------------------------------------------------ dataset writer
 
 
-def _png(path: Path, image: np.ndarray) -> None:
-    import cv2
-
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:
-        raise DataError(path, "PNG encoding failed")
-    atomic_write_bytes(path, buf.tobytes())
-
-
 def _config_dict(cfg: SceneConfig, models: list[str]) -> dict:
     d = dataclasses.asdict(cfg)
     d["models"] = models
@@ -644,14 +633,14 @@ def generate_dataset(out_root: str | Path, name: str, models_dirs: list[str | Pa
                 raw = np.clip(np.rint(depth / cfg.depth_scale), 0, 65535).astype(np.uint16)
                 measured = raw.astype(np.float32) * np.float32(cfg.depth_scale)
                 rgb = res.rgb.astype(np.float32) + irng.normal(0, cfg.rgb_noise_std, res.rgb.shape)
-                _png(scene_dir / "rgb" / f"{im_id:06d}.png", np.clip(np.rint(rgb), 0, 255).astype(np.uint8))
-                _png(scene_dir / "depth" / f"{im_id:06d}.png", raw)
+                write_png(scene_dir / "rgb" / f"{im_id:06d}.png", np.clip(np.rint(rgb), 0, 255).astype(np.uint8))
+                write_png(scene_dir / "depth" / f"{im_id:06d}.png", raw)
                 gts = []
                 for gt_idx, ((obj_id, _), mesh, T) in enumerate(zip(arrangement, objs, poses)):
                     g = instance_gt(ren, mesh, T, K, res.depth, measured, cfg.visib_delta_mm)
-                    _png(scene_dir / "mask" / f"{im_id:06d}_{gt_idx:06d}.png", g.mask.astype(np.uint8) * 255)
-                    _png(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png",
-                         g.mask_visib.astype(np.uint8) * 255)
+                    write_png(scene_dir / "mask" / f"{im_id:06d}_{gt_idx:06d}.png", g.mask.astype(np.uint8) * 255)
+                    write_png(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png",
+                              g.mask_visib.astype(np.uint8) * 255)
                     gts.append((obj_id, g))
                 scene_camera[str(im_id)] = {
                     "cam_K": K.reshape(-1).tolist(), "depth_scale": cfg.depth_scale,

@@ -34,8 +34,8 @@ def _mssd_over_d(T_est, T_gt, mesh, d) -> float:
 @pytest.fixture(scope="module")
 def scene(shared_data, tmp_path_factory):
     """The files of one synthetic RGB-D view of the HOPE model and its ground truth."""
-    from geo6dpose.own_object import camera_json, load_mesh, render_example, write_png
-    from geo6dpose.io import write_json
+    from geo6dpose.io import write_json, write_png
+    from geo6dpose.own_object import camera_json, load_mesh, render_example
 
     root = tmp_path_factory.mktemp("own_object")
     mesh, d = load_mesh(_hope(shared_data), "mm")
@@ -253,7 +253,7 @@ def test_onboard_mesh_errors(tmp_path, shared_data, capsys):
 def test_pose_errors(scene, tmp_path, capsys):
     """Bad inputs stop before the database loads, with one line naming the file at fault."""
     f, v = scene["files"], scene["view"]
-    from geo6dpose.own_object import write_png
+    from geo6dpose.io import write_png
 
     H, W = v.mask.shape
     empty, small, small_depth = tmp_path / "empty.png", tmp_path / "small.png", tmp_path / "small_depth.png"
