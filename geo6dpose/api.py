@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, config_hash, from_dict
+from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, from_dict
 from geo6dpose.errors import ConfigError, DataError
 from geo6dpose.mesh import Mesh
 
@@ -116,14 +116,6 @@ def onboarding_config(backbone: BackboneConfig, alpha_deg: float = 25.0, delta_d
     return cfg
 
 
-def onboarding_key(cfg: OnboardingConfig, template_focal_px: float, mesh_digest: str, units: str) -> str:
-    """Hash of everything a database depends on (config, template focal, mesh file, units)."""
-    from geo6dpose.onboarding.onboard import hashed_config
-
-    return config_hash({"onboarding": hashed_config(cfg), "f": round(float(template_focal_px), 6),
-                        "mesh": mesh_digest, "units": units})
-
-
 def appearance(mesh: Mesh) -> str:
     """How the mesh is coloured: ``texture``, ``vertex colours`` or ``none (rendered grey)``."""
     if mesh.texture is not None and mesh.uv is not None:
@@ -209,7 +201,7 @@ class Geo6DPose:
             inference: estimator options (:class:`geo6dpose.config.InferenceConfig`).
             onboarding: base onboarding options (alpha/delta/backbone/working distance override it).
         """
-        from geo6dpose.onboarding.onboard import _file_digest
+        from geo6dpose.io import file_digest
         from geo6dpose.mesh import mesh_diameter
         from geo6dpose.own_object import load_mesh
 
@@ -217,7 +209,7 @@ class Geo6DPose:
             m, d, source, digest, units = mesh, mesh_diameter(mesh.vertices), mesh.name or "<Mesh>", "in-memory", "mm"
         else:
             m, d = load_mesh(mesh, units)
-            source, digest = str(Path(mesh).resolve()), _file_digest(Path(mesh))
+            source, digest = str(Path(mesh).resolve()), file_digest(mesh)
         bcfg = BackboneConfig(name=backbone, layer=layer, final_norm=final_norm, weights=weights,
                               random_init=random_weights)
         cfg = onboarding_config(bcfg, alpha_deg, delta_deg, working_distance_mm, onboarding)
@@ -231,7 +223,7 @@ class Geo6DPose:
         """:meth:`from_mesh` after the mesh is loaded (mm) and the config resolved; ``log`` (e.g.
         ``print``) is told the backbone and the template count before the work starts."""
         from geo6dpose.features.backbones import load_backbone
-        from geo6dpose.onboarding.onboard import onboard_object
+        from geo6dpose.onboarding.onboard import TemplateSource, database_key, onboard_object
         from geo6dpose.render import Renderer
 
         check_device(device)
@@ -250,7 +242,8 @@ class Geo6DPose:
                 f"{len(view_rotations(cfg.alpha_deg, cfg.delta_deg))} templates {where}")
         with Renderer(S, S, znear=znear, zfar=zfar) as ren:
             db = onboard_object(m, OBJ_ID, d, _template_camera(f, S), cfg, bb, ren, progress=progress)
-        info = {"format": FORMAT, "key": onboarding_key(cfg, f, digest, units), "mesh": source, "mesh_digest": digest,
+        key = database_key(cfg, f, TemplateSource(mesh_digest=digest, units=units))
+        info = {"format": FORMAT, "key": key, "mesh": source, "mesh_digest": digest,
                 "units": units, "diameter_mm": d, "template_focal_px": f,
                 "working_distance_mm": getattr(cfg, "scene_distance_mm", None),
                 "n_vertices": int(len(m.vertices)), "n_faces": int(len(m.faces)), "appearance": appearance(m)}

@@ -405,10 +405,10 @@ def onboard_mesh_command(a, log=print) -> Path:
 
     Re-running with the same mesh file, units and settings reuses the folder (nothing recomputed).
     """
-    from geo6dpose.api import Geo6DPose, appearance, onboarding_config, onboarding_key
+    from geo6dpose.api import Geo6DPose, appearance, onboarding_config
     from geo6dpose.config import BackboneConfig
-    from geo6dpose.io import read_json
-    from geo6dpose.onboarding.onboard import _file_digest
+    from geo6dpose.io import file_digest, read_json
+    from geo6dpose.onboarding.onboard import TemplateSource, database_key
 
     out, path = Path(a.out), Path(a.mesh)
     if out.exists() and not (out / "object.json").is_file() and (out.is_file() or any(out.iterdir())):
@@ -417,8 +417,8 @@ def onboard_mesh_command(a, log=print) -> Path:
     bcfg = BackboneConfig(name=a.backbone, layer=a.layer, final_norm=a.final_norm, weights=a.weights,
                           random_init=a.random_weights)
     cfg = onboarding_config(bcfg, a.alpha, a.delta, a.working_distance_mm)
-    digest = _file_digest(path)
-    key = onboarding_key(cfg, a.template_focal, digest, a.units)
+    digest = file_digest(path)
+    key = database_key(cfg, float(a.template_focal), TemplateSource(mesh_digest=digest, units=a.units))
     log(f"mesh: {path} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, {appearance(mesh)}), "
         f"units {a.units}, diameter {d:.1f} mm")
     if (out / "object.json").is_file() and read_json(out / "object.json").get("key") == key:

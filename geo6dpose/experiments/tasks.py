@@ -226,7 +226,7 @@ def _onboard_jobs(job: RunJob, templates: Path, results: Path, threads: int | No
 
 def onboard_done(j: OnboardJob) -> bool:
     """The database exists and was built from the current model file (onboard_dataset's rule)."""
-    from geo6dpose.onboarding.onboard import _file_digest
+    from geo6dpose.io import file_digest
 
     meta = j.folder / "meta.json"
     if not meta.is_file():
@@ -234,7 +234,7 @@ def onboard_done(j: OnboardJob) -> bool:
     from geo6dpose.bop.dataset import BopDataset
 
     model = Path(BopDataset(j.src.root, j.src.name, "test").models_path) / f"obj_{j.obj_id:06d}.ply"
-    return read_json(meta).get("model_digest") == _file_digest(model)
+    return read_json(meta).get("model_digest") == file_digest(model)
 
 
 def chunk_done(job: RunJob, i: int) -> bool:

@@ -5,11 +5,10 @@ config, the template camera and the model file, so any change re-onboards and no
 """
 from __future__ import annotations
 
-import hashlib
 import queue
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator
 
@@ -19,8 +18,10 @@ from tqdm.auto import tqdm
 
 from geo6dpose.camera import CameraIntrinsics
 from geo6dpose.config import OnboardingConfig, config_hash, to_dict, torch_dtype
+from geo6dpose.errors import ConfigError
 from geo6dpose.features.patches import foreground_patches, patch_points
 from geo6dpose.features.pca import fit_pca
+from geo6dpose.io import file_digest, read_json
 from geo6dpose.mesh import Mesh
 from geo6dpose.onboarding.database import TemplateDatabase
 from geo6dpose.onboarding.templates import (TemplateView, model_centre, render_templates, scene_distance,
@@ -160,29 +161,51 @@ def onboard_object(mesh: Mesh, obj_id: int, diameter: float, camera: CameraIntri
                             K_R.K, pca, meta)
 
 
-def _file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+@dataclass(frozen=True)
+class TemplateSource:
+    """What a template database is rendered from, besides its config and template focal length.
+
+    Either ``dataset``, a BOP dataset's name (its model files are checked object by object, through
+    ``meta.json``'s ``model_digest``), or ``mesh_digest`` and ``units``, an own object's mesh file
+    (:func:`geo6dpose.io.file_digest`) and what one of its units is (``"mm"`` or ``"m"``).
+    """
+
+    dataset: str | None = None
+    mesh_digest: str | None = None
+    units: str | None = None
+
+    def __post_init__(self):
+        if (self.dataset is None) == (self.mesh_digest is None) or (self.mesh_digest is None) != (self.units is None):
+            raise ConfigError(f"template source: a dataset name, or a mesh digest and its units; got {self}")
+
+
+def database_key(cfg: OnboardingConfig, template_focal_px: float, source: TemplateSource) -> str:
+    """The cache key of a template database: a hash of its config, template focal (px) and source.
+
+    The one key function (the dataset caches' :func:`onboarding_key` and the own objects'
+    ``object.json`` both come here). Its two layouts are kept as they were first written, so
+    existing caches keep their keys: a dataset key carries a non-float32 ``feature_dtype`` beside
+    the config (where the former keyword argument put it), an own-object key inside it. The focal
+    is rounded as given (a dataset's ``camera.f_mean`` is a numpy float, rounded the numpy way).
+    """
+    d = hashed_config(cfg)
+    f = round(template_focal_px, 6)
+    if source.dataset is None:
+        return config_hash({"onboarding": d, "f": f, "mesh": source.mesh_digest, "units": source.units})
+    dt = d.pop("feature_dtype", "float32")
+    key = {"onboarding": d, "f": f, "dataset": source.dataset}
+    if dt != "float32":
+        key["feature_dtype"] = dt
+    return config_hash(key)
 
 
 def onboarding_key(cfg: OnboardingConfig, camera: CameraIntrinsics, dataset_name: str,
                    feature_dtype: str | None = None) -> str:
-    """Cache key of a dataset's template databases: config + template focal + dataset name.
-
-    ``cfg.feature_dtype`` (or the ``feature_dtype`` override) enters when it is not float32, in
-    the place the former keyword argument put it, so earlier keys of both dtypes stay valid.
-    """
+    """Cache key of a dataset's template databases: config + template focal + dataset name
+    (:func:`database_key`; ``feature_dtype``, the former keyword, overrides ``cfg``'s)."""
     if feature_dtype is not None:
         cfg = replace(cfg, feature_dtype=feature_dtype)
-    d = hashed_config(cfg)
-    dt = d.pop("feature_dtype", "float32")
-    key = {"onboarding": d, "f": round(camera.f_mean, 6), "dataset": dataset_name}
-    if dt != "float32":
-        key["feature_dtype"] = dt
-    return config_hash(key)
+    return database_key(cfg, camera.f_mean, TemplateSource(dataset=dataset_name))
 
 
 def resolve_template_distance(cfg: OnboardingConfig, dataset) -> OnboardingConfig:
@@ -215,8 +238,6 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
     obj_ids = list(dataset.obj_ids if obj_ids is None else obj_ids)
     unknown = sorted(set(obj_ids) - set(dataset.obj_ids))
     if unknown:
-        from geo6dpose.errors import ConfigError
-
         raise ConfigError(f"{dataset.name}: unknown object id(s) {unknown}; known: {dataset.obj_ids}")
     scene = dataset.scene_ids[0]
     camera = dataset.camera(scene, dataset.image_ids(scene)[0])
@@ -228,11 +249,9 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
     todo, done = [], {}
     for oid in obj_ids:
         folder = database_dir(Path(out), key, oid)
-        model_digest = _file_digest(Path(dataset.models_path) / f"obj_{oid:06d}.ply")
+        model_digest = file_digest(Path(dataset.models_path) / f"obj_{oid:06d}.ply")
         meta = folder / "meta.json"
         if meta.is_file():
-            from geo6dpose.io import read_json
-
             if read_json(meta).get("model_digest") == model_digest:
                 done[oid] = folder
                 continue
