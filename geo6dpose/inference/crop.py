@@ -34,8 +34,9 @@ BOX_FRACTION = 0.75  # typical ratio of a template's box side to d_px (views var
 # give f ~ 0, a crop spanning ~180 degrees and a singular homography. 0.05 S caps the crop's field of
 # view at 2 atan(10) ~ 169 degrees; no real instance comes near it (LM-O crops: f ~ 3-8 S).
 MIN_FOCAL_FRACTION = 0.05
-PATCH_DEPTH_SAMPLES = 4  # per side: a 4x4 grid over the central half of each patch
-PATCH_DEPTH_SPAN = 1.0  # fraction of the patch side the grid spans
+PATCH_DEPTH_SAMPLES = 4  # per side: a 4x4 grid of cell centres tiling the whole patch
+PATCH_DEPTH_SPAN = 1.0  # fraction of the patch side the grid spans (1.0: the whole patch, samples at
+#                          +-1/8 and +-3/8 of the side from the centre; 0.5 would be the central half)
 
 
 @dataclass(frozen=True)

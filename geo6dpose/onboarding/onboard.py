@@ -208,13 +208,18 @@ def onboarding_key(cfg: OnboardingConfig, camera: CameraIntrinsics, dataset_name
     return database_key(cfg, camera.f_mean, TemplateSource(dataset=dataset_name))
 
 
-def resolve_template_distance(cfg: OnboardingConfig, dataset) -> OnboardingConfig:
+def resolve_template_distance(cfg: OnboardingConfig, dataset, log=None) -> OnboardingConfig:
     """``cfg`` with ``scene_distance_mm`` set from ``dataset`` under the ``scene`` rule (unchanged
-    otherwise, or when the dataset has no distance to give: the paper rule then applies)."""
+    otherwise, or when the dataset has no distance to give: the paper rule then applies, and
+    ``log`` is told why). Reads no ground truth (:func:`scene_distance`)."""
     if cfg.template_distance != "scene" or cfg.scene_distance_mm is not None:
         return cfg
-    z, _ = scene_distance(dataset)
-    return cfg if z is None else replace(cfg, scene_distance_mm=round(z, 2))
+    z, why = scene_distance(dataset)
+    if z is None:
+        if log:
+            log(f"template distance: {why}; the paper rule z = f d / d_px applies")
+        return cfg
+    return replace(cfg, scene_distance_mm=round(z, 2))
 
 
 def database_dir(out: Path, key: str, obj_id: int) -> Path:
@@ -244,7 +249,7 @@ def onboard_dataset(dataset, obj_ids: list[int] | None, cfg: OnboardingConfig, o
     if feature_dtype is not None:  # the former keyword; the config field is the setting
         cfg = replace(cfg, feature_dtype=feature_dtype)
     torch_dtype("OnboardingConfig.feature_dtype", cfg.feature_dtype)
-    cfg = resolve_template_distance(cfg, dataset)
+    cfg = resolve_template_distance(cfg, dataset, log)
     key = onboarding_key(cfg, camera, dataset.name)
     todo, done = [], {}
     for oid in obj_ids:
