@@ -74,7 +74,7 @@ tables:
 		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS),) $(if $(filter-out cpu,$(DEVICE)),--device $(DEVICE),)
 
 book:
-	$(PY) -m geo6dpose.experiments.book_build
+	$(PY) -m geo6dpose.report.book_build
 
 bench:
 	$(PY) -m geo6dpose bench --device $(DEVICE) --out bench

@@ -1,5 +1,5 @@
 # Jupyter Book 1.x (Sphinx + MyST-NB): builds offline. Entry point: `make book`
-# (python -m geo6dpose.experiments.book_build), which stages notebooks/*.md next to this file,
+# (python -m geo6dpose.report.book_build), which stages notebooks/*.md next to this file,
 # executes every notebook and treats every Sphinx warning as an error.
 title: "Geo6DPose, executable"
 author: "geo6dpose contributors"

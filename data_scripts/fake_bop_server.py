@@ -16,7 +16,7 @@ here from BOP's published download instructions and file listings independently 
   weights (:class:`geo6dpose.features.vit.DinoViT`, whose keys the official code's match:
   ``tests/test_dinov2_parity.py``).
 
-Content: small synthetic scenes of the project's procedural objects (:mod:`geo6dpose.synthetic`),
+Content: small synthetic scenes of the project's procedural objects (:mod:`geo6dpose.datagen.synthetic`),
 1-2 images per dataset, with each dataset's quirks: ITODD grey-scale ``gray/*.tif`` images and
 ``.tif`` depth, 1280x960; T-LESS 720x540; HB and ITODD test splits without GT (as BOP ships
 them); YCB-V two scenes with different intrinsics; IC-BIN and ITODD several instances per object;
@@ -39,7 +39,7 @@ import json
 import shutil
 import threading
 import zipfile
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -146,7 +146,8 @@ def _zip_tree(archive: Path, base: Path, members: list[Path]) -> None:
 def _render(d: FakeDataset, work: Path, seed: int) -> Path:
     """Synthetic scenes of ``d`` (one render pass per camera), merged into ``work/<name>``."""
     from geo6dpose.io import read_json, write_json
-    from geo6dpose.synthetic import SceneConfig, detections_filename, generate_dataset, procedural_objects, write_models
+    from geo6dpose.datagen.synthetic import SceneConfig, detections_filename, generate_dataset
+    from geo6dpose.datagen.objects import procedural_objects, write_models
 
     models_src = work / "_objects"
     if not models_src.is_dir():

@@ -3,7 +3,7 @@
     python -m data_scripts.make_lmo_rgb [--src ../shared/data] [--out data/lmo_rgb] [--images 3,5,...] [--seed 0]
 
 Writes ``<out>/lmo`` (a BOP dataset folder: real RGB, depth rendered from the GT poses with a
-Kinect noise model, real depth kept for image 3). See :mod:`geo6dpose.lmo_rgb` for what the depth
+Kinect noise model, real depth kept for image 3). See :mod:`geo6dpose.datagen.lmo_rgb` for what the depth
 holds and why its numbers are not LM-O's. Re-runs are byte-identical; an up-to-date folder is kept.
 """
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from geo6dpose.errors import Geo6DError
-from geo6dpose.lmo_rgb import LABEL, RenderedDepthModel, build_lmo_rgb
+from geo6dpose.datagen.lmo_rgb import LABEL, RenderedDepthModel, build_lmo_rgb
 from geo6dpose.paths import shared_data_root
 
 

@@ -1,4 +1,4 @@
-"""Render a small synthetic BOP dataset (thin CLI over :func:`geo6dpose.synthetic.generate_dataset`).
+"""Render a small synthetic BOP dataset (thin CLI over :func:`geo6dpose.datagen.synthetic.generate_dataset`).
 
     python -m data_scripts.make_synthetic --out data/bop --name synth
     python -m data_scripts.make_synthetic --out data/bop --name lmosynth \\
@@ -15,7 +15,7 @@ import sys
 import time
 
 from geo6dpose.errors import Geo6DError
-from geo6dpose.synthetic import SceneConfig, detections_filename, generate_dataset
+from geo6dpose.datagen.synthetic import SceneConfig, detections_filename, generate_dataset
 
 
 def build_parser() -> argparse.ArgumentParser:

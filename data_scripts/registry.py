@@ -35,16 +35,16 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from geo6dpose.bop.dataset import DATASET_SPECS, DatasetSpec
 from geo6dpose.errors import ConfigError
-from geo6dpose.paths import DEFAULT_DATASETS_ROOT, datasets_root, detections_path, detections_relpath  # noqa: F401 (re-exported)
+from geo6dpose.paths import (  # noqa: F401 (re-exported)
+    DEFAULT_DATASETS_ROOT, REPO, datasets_root, detections_path, detections_relpath, weights_dir)
 
 HF = "https://huggingface.co/datasets/bop-benchmark"
 BOP_SERVER = "https://bop.felk.cvut.cz/media/data/bop_datasets"
 CNOS_HF = f"{HF}/bop_extra/resolve/main/default_detections/classic_bop23_model_based_unseen/cnos-fastsam"
 DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2"
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_WEIGHTS_DIR = Path("~/.cache/geo6dpose/weights")
 
 NOT_PUBLISHED = "sha256 not published by BOP; recorded on first download"
 URL_BASE_ENV = "GEO6D_URL_BASE"  # test only: serve every URL from a local server
@@ -52,25 +52,41 @@ TEST_HASHES_ENV = "GEO6D_TEST_HASHES"  # test only: sizes/hashes of the local se
 
 
 @dataclass(frozen=True)
-class BopDataset:
-    """One BOP core dataset as the library reads it: ``<root>/<name>/{models,<test_split>}``.
+class DatasetDownload:
+    """What downloading a BOP core dataset adds to its :class:`geo6dpose.bop.dataset.DatasetSpec`
+    (folders, title, targets: read from the spec, never repeated here).
 
     Attributes:
         name: BOP short name (``lmo``).
-        title: human name.
-        test_split: folder of the BOP'19 test images (``test`` or ``test_primesense``).
-        image_dirs: per-scene image folders of that split (ITODD is grey-scale).
         licence: dataset licence as the BOP website / HF dataset card states it.
-        models_dir: model folder the models archive installs and the library renders from
-            (T-LESS ships ``models_cad/``, ``models_eval/`` and ``models_reconst/``, no ``models/``).
     """
 
     name: str
-    title: str
-    test_split: str
-    image_dirs: tuple[str, ...]
     licence: str
-    models_dir: str = "models"
+
+    @property
+    def spec(self) -> DatasetSpec:
+        return DATASET_SPECS[self.name]
+
+    @property
+    def title(self) -> str:
+        return self.spec.title
+
+    @property
+    def test_split(self) -> str:
+        """Folder of the BOP'19 test images (``test`` or ``test_primesense``)."""
+        return "test" + (f"_{self.spec.split_type}" if self.spec.split_type else "")
+
+    @property
+    def image_dirs(self) -> tuple[str, ...]:
+        """Per-scene image folders of that split (ITODD is grey-scale)."""
+        return (self.spec.modality, "depth")
+
+    @property
+    def models_dir(self) -> str:
+        """Model folder the models archive installs and the library renders from (T-LESS ships
+        ``models_cad/``, ``models_eval/`` and ``models_reconst/``, no ``models/``)."""
+        return self.spec.models
 
 
 @dataclass(frozen=True)
@@ -121,18 +137,20 @@ class RemoteFile:
         return self.size if self.size is not None else self.approx_size
 
 
-DATASETS: dict[str, BopDataset] = {
+#: The licence of each core dataset (the rest of its facts: DATASET_SPECS), in the paper's order.
+DATASETS: dict[str, DatasetDownload] = {
     d.name: d
     for d in (
-        BopDataset("lmo", "Linemod-Occluded", "test", ("rgb", "depth"), "CC BY-SA 4.0"),
-        BopDataset("tless", "T-LESS", "test_primesense", ("rgb", "depth"), "CC BY 4.0", "models_cad"),
-        BopDataset("tudl", "TU Dresden Light", "test", ("rgb", "depth"), "CC BY-SA 4.0"),
-        BopDataset("icbin", "IC-BIN", "test", ("rgb", "depth"), "CC BY-SA 4.0"),
-        BopDataset("itodd", "MVTec ITODD", "test", ("gray", "depth"), "CC BY-NC-SA 4.0"),
-        BopDataset("hb", "HomebrewedDB", "test_primesense", ("rgb", "depth"), "CC0 1.0"),
-        BopDataset("ycbv", "YCB-Video", "test", ("rgb", "depth"), "MIT"),
+        DatasetDownload("lmo", "CC BY-SA 4.0"),
+        DatasetDownload("tless", "CC BY 4.0"),
+        DatasetDownload("tudl", "CC BY-SA 4.0"),
+        DatasetDownload("icbin", "CC BY-SA 4.0"),
+        DatasetDownload("itodd", "CC BY-NC-SA 4.0"),
+        DatasetDownload("hb", "CC0 1.0"),
+        DatasetDownload("ycbv", "MIT"),
     )
 }
+assert list(DATASETS) == list(DATASET_SPECS), "one licence per core dataset, in the spec's order"
 
 # (size, sha256, provenance) per archive where a public record exists; everything else is
 # (None, None, NOT_PUBLISHED). HF LFS pointers give both the size and the sha256 of the blob.
@@ -169,7 +187,7 @@ _APPROX: dict[str, int] = {
 }
 
 
-def _archive(ds: BopDataset, part: str, filename: str, what: str, marker: str) -> RemoteFile:
+def _archive(ds: DatasetDownload, part: str, filename: str, what: str, marker: str) -> RemoteFile:
     size, sha, prov = _KNOWN.get(filename, (None, None, NOT_PUBLISHED))
     return RemoteFile(
         key=f"{ds.name}/{part}",
@@ -187,7 +205,7 @@ def _archive(ds: BopDataset, part: str, filename: str, what: str, marker: str) -
     )
 
 
-def _test_archive_name(ds: BopDataset) -> str:
+def _test_archive_name(ds: DatasetDownload) -> str:
     suffix = "_primesense" if ds.test_split == "test_primesense" else ""
     return f"{ds.name}_test{suffix}_bop19.zip"
 
@@ -302,7 +320,7 @@ WEIGHTS: dict[str, RemoteFile] = {
 }
 
 
-def dataset(name: str) -> BopDataset:
+def dataset(name: str) -> DatasetDownload:
     try:
         return DATASETS[name]
     except KeyError:
@@ -314,11 +332,6 @@ def weights_file(name: str) -> RemoteFile:
         return _test_overrides(WEIGHTS[name])
     except KeyError:
         raise ConfigError(f"unknown backbone weights '{name}'; known: {' '.join(WEIGHTS)}") from None
-
-
-def weights_dir() -> Path:
-    """``$GEO6D_WEIGHTS`` or ``~/.cache/geo6dpose/weights``."""
-    return Path(os.environ.get("GEO6D_WEIGHTS") or DEFAULT_WEIGHTS_DIR).expanduser()
 
 
 def weights_path(name: str) -> Path:

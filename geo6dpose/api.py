@@ -15,18 +15,31 @@ folder (what ``geo6dpose onboard-mesh`` writes and ``geo6dpose pose`` reads):
 
 Units: millimetres throughout, OpenCV camera frame (x right, y down, z forward);
 ``ObjectPose.T_cam_from_obj_m`` gives the same transform in metres.
+
+:func:`onboard_mesh` and :func:`pose_from_files` are ``geo6dpose onboard-mesh`` and
+``geo6dpose pose`` as functions: files in, a database folder or a pose JSON out.
+
+Imports: torch, the renderer (pyrender / OpenGL) and the modules built on them are imported
+inside the methods that use them, so ``from geo6dpose import Geo6DPose`` stays a light import
+(no torch: ~0.4 s; the first onboarding or estimate pays for them, ~5 s); the rest is imported here.
 """
 from __future__ import annotations
 
-
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from geo6dpose.camera import CameraIntrinsics
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, from_dict
 from geo6dpose.errors import ConfigError, DataError
-from geo6dpose.mesh import Mesh
+from geo6dpose.inference.inputs import InputError, normalize_rgb
+from geo6dpose.io import atomic_folder, file_digest, read_json, write_json, write_png
+from geo6dpose.mesh import Mesh, load_ply, mesh_diameter
+from geo6dpose.own_object import (Camera, check_depth, check_K, check_masks, input_error, load_mesh, overlay_image,
+                                  parse_K, read_camera_json, read_depth_file, read_mask_file, read_rgb_file)
+from geo6dpose.provenance import provenance
 
 #: The object id an own-object database uses internally (one object per database).
 OBJ_ID = 1
@@ -125,7 +138,7 @@ def appearance(mesh: Mesh) -> str:
 
 def check_device(device: str) -> str:
     """``device`` when torch can use it here, else a one-line ConfigError (not torch's traceback)."""
-    import torch
+    import torch  # see the module docstring
 
     try:
         dev = torch.device(device)
@@ -139,9 +152,7 @@ def check_device(device: str) -> str:
     return str(device)
 
 
-def _template_camera(focal_px: float, size: int):
-    from geo6dpose.camera import CameraIntrinsics
-
+def _template_camera(focal_px: float, size: int) -> CameraIntrinsics:
     c = (size - 1) / 2.0
     return CameraIntrinsics(np.array([[focal_px, 0, c], [0, focal_px, c], [0, 0, 1.0]]), size, size)
 
@@ -201,10 +212,6 @@ class Geo6DPose:
             inference: estimator options (:class:`geo6dpose.config.InferenceConfig`).
             onboarding: base onboarding options (alpha/delta/backbone/working distance override it).
         """
-        from geo6dpose.io import file_digest
-        from geo6dpose.mesh import mesh_diameter
-        from geo6dpose.own_object import load_mesh
-
         if isinstance(mesh, Mesh):
             m, d, source, digest, units = mesh, mesh_diameter(mesh.vertices), mesh.name or "<Mesh>", "in-memory", "mm"
         else:
@@ -222,8 +229,9 @@ class Geo6DPose:
                  progress: bool = True, log=None) -> "Geo6DPose":
         """:meth:`from_mesh` after the mesh is loaded (mm) and the config resolved; ``log`` (e.g.
         ``print``) is told the backbone and the template count before the work starts."""
-        from geo6dpose.features.backbones import load_backbone
+        from geo6dpose.features.backbones import load_backbone  # torch and OpenGL: see the module docstring
         from geo6dpose.onboarding.onboard import TemplateSource, database_key, onboard_object
+        from geo6dpose.onboarding.views import view_rotations
         from geo6dpose.render import Renderer
 
         check_device(device)
@@ -234,8 +242,6 @@ class Geo6DPose:
         S = bb.input_size
         znear, zfar = _template_clip(cfg, d, f)
         if log is not None:
-            from geo6dpose.onboarding.views import view_rotations
-
             z = getattr(cfg, "scene_distance_mm", None)
             where = f"at {z:g} mm" if z else f"at z = f d / d_px = {f * d / cfg.object_px:.0f} mm (f = {f:g} px)"
             log(f"backbone: {bb.name} [{bb.weights_label}] on {device}; rendering and describing "
@@ -253,9 +259,7 @@ class Geo6DPose:
     def save(self, folder: str | Path) -> Path:
         """Write the onboarded object to ``folder`` atomically (an existing one is replaced only
         once the new one is complete). Returns ``folder``."""
-        from geo6dpose.io import atomic_folder, write_json
-        from geo6dpose.provenance import provenance
-        from geo6dpose.synthetic import write_ply
+        from geo6dpose.datagen.objects import write_ply  # imports torch (geometry): see the module docstring
 
         folder = Path(folder)
         if folder.is_dir() and not (folder / "object.json").is_file() and any(folder.iterdir()):
@@ -273,9 +277,7 @@ class Geo6DPose:
              backbone=None) -> "Geo6DPose":
         """An object :meth:`save` (or ``geo6dpose onboard-mesh``) wrote; the backbone is rebuilt
         from the database's config on ``device`` unless ``backbone`` (a loaded one) is given."""
-        from geo6dpose.features.backbones import load_backbone
-        from geo6dpose.io import read_json
-        from geo6dpose.mesh import load_ply
+        from geo6dpose.features.backbones import load_backbone  # torch: see the module docstring
         from geo6dpose.onboarding.database import TemplateDatabase
 
         folder = Path(folder)
@@ -300,7 +302,7 @@ class Geo6DPose:
     def estimator(self):
         """The underlying :class:`geo6dpose.inference.estimator.Geo6DPoseEstimator` (built once)."""
         if self._estimator is None:
-            from geo6dpose.inference.estimator import Geo6DPoseEstimator, ObjectModel
+            from geo6dpose.inference.estimator import Geo6DPoseEstimator, ObjectModel  # torch: module docstring
             from geo6dpose.inference.refine import surface_samples
             from geo6dpose.onboarding.templates import model_centre
 
@@ -336,9 +338,7 @@ class Geo6DPose:
             InputError / DataError: one line naming the input: empty or wrong-size mask, depth of
             the wrong size or an implausible scale, K inconsistent with the image.
         """
-        from geo6dpose.inference.estimator import InstanceInput
-        from geo6dpose.inference.inputs import InputError, normalize_rgb
-        from geo6dpose.own_object import check_depth, check_K, check_masks, input_error
+        from geo6dpose.inference.estimator import InstanceInput  # torch: see the module docstring
 
         src = dict(sources or {})
         single = not isinstance(mask, (list, tuple))
@@ -368,8 +368,6 @@ class Geo6DPose:
     def overlay(self, rgb: np.ndarray, K: np.ndarray, poses, masks=None) -> np.ndarray:
         """``rgb (HxWx3 uint8)`` with the model's outline at each pose (an :class:`ObjectPose`,
         a list of them, or 4x4 arrays), fallbacks in orange, the masks (if given) in white."""
-        from geo6dpose.own_object import overlay_image
-
         poses = [poses] if isinstance(poses, ObjectPose) or np.ndim(poses) == 2 else list(poses)
         T = [p.T_cam_from_obj if isinstance(p, ObjectPose) else np.asarray(p) for p in poses]
         fb = [getattr(p, "fallback", None) for p in poses]
@@ -383,3 +381,118 @@ class Geo6DPose:
                 f"{self.database.num_templates} templates, {self.backbone.name}, device={self.inference.device})")
 
 
+# ------------------------------------------------------------------------------ the two commands as functions
+
+
+def onboard_mesh(mesh: str | Path, units: str, out: str | Path, backbone: BackboneConfig, *,
+                 alpha_deg: float = 25.0, delta_deg: float = 60.0, working_distance_mm: float | None = None,
+                 template_focal_px: float = DEFAULT_TEMPLATE_FOCAL_PX, device: str = "cpu", log=print) -> Path:
+    """``geo6dpose onboard-mesh``: a mesh file -> the object database folder ``out``.
+
+    Re-running with the same mesh file, units and settings reuses the folder (nothing recomputed:
+    ``object.json``'s key is compared first). The mesh is checked (units, diameter) before the
+    backbone loads. Arguments as :meth:`Geo6DPose.from_mesh`; ``log`` gets the progress lines.
+
+    Raises:
+        DataError: ``out`` exists and is not an object database, or the mesh file is at fault.
+        ConfigError: bad units, angles, working distance, focal or device.
+    """
+    from geo6dpose.onboarding.onboard import TemplateSource, database_key  # torch: see the module docstring
+
+    out, path = Path(out), Path(mesh)
+    if out.exists() and not (out / "object.json").is_file() and (out.is_file() or any(out.iterdir())):
+        raise DataError(out, "exists and is not an object database: choose another --out")
+    m, d = load_mesh(path, units)  # unit errors before the backbone loads
+    cfg = onboarding_config(backbone, alpha_deg, delta_deg, working_distance_mm)
+    digest = file_digest(path)
+    key = database_key(cfg, float(template_focal_px), TemplateSource(mesh_digest=digest, units=units))
+    log(f"mesh: {path} ({len(m.vertices)} vertices, {len(m.faces)} faces, {appearance(m)}), "
+        f"units {units}, diameter {d:.1f} mm")
+    if (out / "object.json").is_file() and read_json(out / "object.json").get("key") == key:
+        log(f"{out}: already onboarded from this mesh file with these settings; reusing it")
+        return out
+    est = Geo6DPose._onboard(m, d, str(path.resolve()), digest, units, cfg, template_focal_px, device=device,
+                             log=log)
+    est.save(out)
+    db, t = est.database, est.database.meta["timings_s"]
+    log(f"wrote {out}: {db.num_templates} templates, {db.counts().mean():.0f} patches/template, "
+        f"{db.storage_bytes() / 2**20:.1f} MiB, {t['total']:.1f} s (render {t['render']:.1f} s, "
+        f"features {t['features']:.1f} s)")
+    return out
+
+
+def _fmt_T(T: np.ndarray, indent: str = "    ") -> str:
+    """``T (4x4)`` as three lines ``R | t`` (t in mm)."""
+    return "\n".join(indent + " ".join(f"{v:9.4f}" for v in row[:3]) + f" {row[3]:10.2f}" for row in np.asarray(T))
+
+
+def pose_from_files(templates: str | Path, rgb: str | Path, depth: str | Path, masks: list[str | Path],
+                    out: str | Path, *, K: str | None = None, camera: str | Path | None = None,
+                    depth_scale: float | None = None, overlay: str | Path | None = None, refine: str = "none",
+                    device: str = "cpu", log=print) -> dict:
+    """``geo6dpose pose``: database + RGB-D image + camera + masks -> ``out`` (JSON) and an overlay PNG.
+
+    Args:
+        templates: the object database folder (:func:`onboard_mesh`).
+        rgb, depth: the colour image and the depth image (16-bit PNG or float ``.npy``) files.
+        masks: one mask image file per instance.
+        K: intrinsics ``"fx,fy,cx,cy"`` in pixels, or ``camera``: a camera JSON
+            (:func:`geo6dpose.own_object.read_camera_json`); exactly one of them.
+        depth_scale: mm per depth unit; None = the camera JSON's ``depth_scale``, else 1.
+        overlay: PNG to draw the estimated outlines into (None = none).
+        refine: ``none`` or ``icp`` (:class:`geo6dpose.config.InferenceConfig`).
+
+    Returns:
+        the record written to ``out``: per mask, ``T_cam_from_obj`` in mm and in m, the score, the
+        fallback reason (null when the geometric pipeline succeeded) and the estimator's
+        statistics; the load and estimation times (s), the inputs used and provenance. Both
+        outputs are written atomically. The inputs are checked before the database and the
+        backbone load; errors name the file (or the argument) at fault.
+    """
+    if (K is None) == (camera is None):
+        raise ConfigError("pose: give the intrinsics as K (fx,fy,cx,cy) or as a camera JSON, not both")
+    t0 = time.perf_counter()
+    image = read_rgb_file(rgb)
+    raw_depth = read_depth_file(depth)
+    mask_paths = [Path(p) for p in masks]
+    mask_images = [read_mask_file(p) for p in mask_paths]
+    cam = Camera(parse_K(K)) if K is not None else read_camera_json(camera)
+    k_source = "--K" if K is not None else Path(camera)
+    if depth_scale is not None:
+        scale, scale_flag = float(depth_scale), "--depth-scale"
+    elif cam.depth_scale is not None:
+        scale, scale_flag = cam.depth_scale, f"depth_scale ({camera})"
+    else:
+        scale, scale_flag = 1.0, "--depth-scale (default 1)"
+    sources = {"rgb": Path(rgb), "depth": Path(depth), "K": k_source, "K_size": cam.size, "masks": mask_paths,
+               "depth_scale": scale_flag}
+    # the checks estimate() makes, here before the database and the backbone load
+    shape = image.shape[:2]
+    check_K(cam.K, shape, k_source, cam.size)
+    checked = check_masks(mask_images, shape, mask_paths)
+    check_depth(raw_depth, shape, scale, checked, Path(depth), scale_flag)
+    est = Geo6DPose.load(templates, device=device, inference=InferenceConfig(refine=refine))
+    t_load = time.perf_counter() - t0
+    poses = est.estimate(image, raw_depth, cam.K, mask_images, depth_scale=scale, sources=sources)
+    t_est = time.perf_counter() - t0 - t_load
+    stages = poses[0].timings_s
+    record = {
+        "templates": str(templates), "rgb": str(rgb), "depth": str(depth), "depth_scale_mm_per_unit": scale,
+        "K": cam.K.tolist(), "K_source": str(k_source),
+        "object": {k: est.info.get(k) for k in ("mesh", "units", "diameter_mm")},
+        "backbone": est.backbone.name, "backbone_weights": est.backbone.weights_label, "device": device,
+        "poses": [{"mask": str(m), **p.to_dict()} for m, p in zip(mask_paths, poses)],
+        "timing_s": {"load": t_load, "estimate": t_est, "stages": {k: v for k, v in stages.items() if k != "total"}},
+    }
+    drawn = write_png(overlay, est.overlay(image, cam.K, poses, checked)) if overlay else None
+    record["timing_s"]["total"] = time.perf_counter() - t0
+    record.update(provenance())
+    write_json(out, record)
+    for m, p in zip(mask_paths, poses):
+        head = (f"FALLBACK ({p.fallback}): the pose is a guess" if p.fallback else
+                f"{p.n_inliers} inliers of {p.n_correspondences} matches, WAE {p.wae_mm:.2f} mm")
+        log(f"{m}: score {p.score:.3f}, {head}\n  T_cam_from_obj (R | t mm):\n{_fmt_T(p.T_cam_from_obj)}")
+    busy = ", ".join(f"{k} {v:.2f}" for k, v in stages.items() if k != "total" and v > 0.005)
+    log(f"wrote {out}" + (f" and {drawn}" if drawn else "") + f" in {record['timing_s']['total']:.1f} s "
+        f"(inputs, database and backbone {t_load:.1f} s; estimate {t_est:.2f} s: {busy})")
+    return record

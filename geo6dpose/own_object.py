@@ -1,24 +1,32 @@
 """Your own object: mesh loading with stated units, image/mask/camera readers, input checks, overlay.
 
-The pieces behind :class:`geo6dpose.api.Geo6DPose` and the ``onboard-mesh`` / ``pose`` commands.
+The pieces behind :class:`geo6dpose.api.Geo6DPose` and the ``onboard-mesh`` / ``pose`` commands
+(:func:`geo6dpose.api.onboard_mesh`, :func:`geo6dpose.api.pose_from_files`), which import this module.
 Everything here is in millimetres and the OpenCV camera frame (x right, y down, z forward).
 
 Input checks are stricter than the estimator core's (:mod:`geo6dpose.inference.inputs`): a user
 with one image and one camera is better served by an error than by a silent fallback, so an
 empty mask, a depth map whose values cannot be millimetres of this object, or a principal point
 outside the image stop with a one-line error naming the file (or argument) at fault.
+
+Imports: torch (the backbone's image reader, the example scene) and the renderer (pyrender /
+OpenGL, the overlay) are imported inside the functions that use them, so the readers and checks
+stay a light import (``geo6dpose.api`` imports them for ``from geo6dpose import Geo6DPose``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from geo6dpose.errors import ConfigError, DataError
-from geo6dpose.inference.inputs import InputError
+from geo6dpose.inference.inputs import InputError, validate_K
+from geo6dpose.io import read_image, read_json
 from geo6dpose.io import write_png  # noqa: F401 (re-exported: notebook 14 imports it from here)
-from geo6dpose.mesh import Mesh, load_ply, mesh_diameter
+from geo6dpose.mesh import Mesh, _quiet_trimesh, load_ply, mesh_diameter
+from geo6dpose.viz import draw_contours, pose_overlay
 
 #: Millimetres per mesh unit.
 UNITS = {"mm": 1.0, "m": 1000.0}
@@ -79,9 +87,7 @@ def load_mesh(path: str | Path, units: str) -> tuple[Mesh, float]:
 def _with_pbr_texture(path: Path, mesh: Mesh) -> Mesh:
     """``mesh`` with the base-colour texture of a glTF's PBR material, which
     :func:`geo6dpose.mesh.load_ply` misses (it reads ``material.image``, empty for PBR materials)."""
-    import trimesh
-
-    from geo6dpose.mesh import _quiet_trimesh
+    import trimesh  # ~0.3 s, and only glTF files need it here (as in geo6dpose.mesh)
 
     with _quiet_trimesh():
         tm = trimesh.load(path, process=False, force="mesh")
@@ -102,7 +108,7 @@ def _with_pbr_texture(path: Path, mesh: Mesh) -> Mesh:
 
 def read_rgb_file(path: str | Path) -> np.ndarray:
     """An RGB image file as ``(HxWx3) uint8`` (DataError naming the file if unreadable)."""
-    from geo6dpose.features.backbones import read_rgb
+    from geo6dpose.features.backbones import read_rgb  # torch: see the module docstring
 
     return read_rgb(path)
 
@@ -123,10 +129,6 @@ def read_depth_file(path: str | Path) -> np.ndarray:
             first = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise DataError(path, f"not a readable .npy depth map ({first})") from None
     else:
-        import cv2
-
-        from geo6dpose.io import read_image
-
         d = read_image(path, cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
     if d.ndim == 3 and d.shape[2] == 1:
         d = d[..., 0]
@@ -143,10 +145,6 @@ def read_depth_file(path: str | Path) -> np.ndarray:
 
 def read_mask_file(path: str | Path) -> np.ndarray:
     """A mask image as ``(HxW) bool`` (non-zero = object; a colour mask: any non-zero channel)."""
-    import cv2
-
-    from geo6dpose.io import read_image
-
     path = Path(path)
     m = read_image(path, cv2.IMREAD_UNCHANGED)
     if m.ndim == 3:
@@ -191,8 +189,6 @@ def read_camera_json(path: str | Path) -> Camera:
     dataset ``camera.json``), ``{"cam_K": [9 values][, "depth_scale"]}`` (BOP's per-image entry),
     ``{"K": 3x3 or 9 values}``, or a BOP ``scene_camera.json`` with exactly one image.
     """
-    from geo6dpose.io import read_json
-
     path = Path(path)
     d = read_json(path)
     if isinstance(d, dict) and len(d) == 1 and isinstance(next(iter(d.values())), dict) \
@@ -223,8 +219,6 @@ def check_K(K: np.ndarray, shape: tuple[int, int], source="K", size: tuple[int, 
     Besides the core's checks (finite, fx, fy > 0, last row 0 0 1) the principal point must lie in
     the image: outside it, K belongs to another image size or its numbers are out of order.
     """
-    from geo6dpose.inference.inputs import validate_K
-
     try:
         K = validate_K(K)
     except InputError as e:
@@ -312,8 +306,7 @@ def overlay_image(rgb: np.ndarray, mesh: Mesh, poses: list[np.ndarray], K: np.nd
     The input masks, when given, are drawn thin in white first; estimates that are fallbacks are
     outlined in orange, the others in green.
     """
-    from geo6dpose.render import Renderer
-    from geo6dpose.viz import draw_contours, pose_overlay
+    from geo6dpose.render import Renderer  # OpenGL: see the module docstring
 
     H, W = rgb.shape[:2]
     img = rgb
@@ -350,13 +343,14 @@ def render_example(mesh: Mesh, *, distance_mm: float = 500.0, elevation_deg: flo
                    seed: int = 0) -> ExampleView:
     """The object resting on a textured table, seen from ``distance_mm`` by a 640x480 RGB-D camera.
 
-    Colour with pixel noise, depth with structured-light noise (:class:`geo6dpose.synthetic.DepthNoise`),
+    Colour with pixel noise, depth with structured-light noise (:class:`geo6dpose.datagen.synthetic.DepthNoise`),
     the visible mask (BOP's visibility test against the noise-free depth). Deterministic in ``seed``.
     """
+    # torch (metrics, geometry) and OpenGL: see the module docstring
     from geo6dpose.bop.metrics import depth_to_distance, visib_mask_gt
     from geo6dpose.geometry import look_at_rotation, make_transform
     from geo6dpose.render import Renderer
-    from geo6dpose.synthetic import DepthNoise, add_depth_noise, table_mesh
+    from geo6dpose.datagen.synthetic import DepthNoise, add_depth_noise, table_mesh
 
     rng = np.random.default_rng(seed)
     v = mesh.vertices
@@ -395,107 +389,3 @@ def camera_json(K: np.ndarray, width: int, height: int, depth_scale: float = 1.0
     """The camera JSON :func:`read_camera_json` reads (BOP's ``camera.json`` layout)."""
     return {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
             "width": int(width), "height": int(height), "depth_scale": float(depth_scale)}
-
-
-# ------------------------------------------------------------------------------ commands
-
-
-def onboard_mesh_command(a, log=print) -> Path:
-    """``geo6dpose onboard-mesh``: mesh file -> object database folder ``a.out``.
-
-    Re-running with the same mesh file, units and settings reuses the folder (nothing recomputed).
-    """
-    from geo6dpose.api import Geo6DPose, appearance, onboarding_config
-    from geo6dpose.config import BackboneConfig
-    from geo6dpose.io import file_digest, read_json
-    from geo6dpose.onboarding.onboard import TemplateSource, database_key
-
-    out, path = Path(a.out), Path(a.mesh)
-    if out.exists() and not (out / "object.json").is_file() and (out.is_file() or any(out.iterdir())):
-        raise DataError(out, "exists and is not an object database: choose another --out")
-    mesh, d = load_mesh(path, a.units)  # unit errors before the backbone loads
-    bcfg = BackboneConfig(name=a.backbone, layer=a.layer, final_norm=a.final_norm, weights=a.weights,
-                          random_init=a.random_weights)
-    cfg = onboarding_config(bcfg, a.alpha, a.delta, a.working_distance_mm)
-    digest = file_digest(path)
-    key = database_key(cfg, float(a.template_focal), TemplateSource(mesh_digest=digest, units=a.units))
-    log(f"mesh: {path} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, {appearance(mesh)}), "
-        f"units {a.units}, diameter {d:.1f} mm")
-    if (out / "object.json").is_file() and read_json(out / "object.json").get("key") == key:
-        log(f"{out}: already onboarded from this mesh file with these settings; reusing it")
-        return out
-    est = Geo6DPose._onboard(mesh, d, str(path.resolve()), digest, a.units, cfg, a.template_focal, device=a.device,
-                             log=log)
-    est.save(out)
-    db, t = est.database, est.database.meta["timings_s"]
-    log(f"wrote {out}: {db.num_templates} templates, {db.counts().mean():.0f} patches/template, "
-        f"{db.storage_bytes() / 2**20:.1f} MiB, {t['total']:.1f} s (render {t['render']:.1f} s, "
-        f"features {t['features']:.1f} s)")
-    return out
-
-
-def _fmt_T(T: np.ndarray, indent: str = "    ") -> str:
-    return "\n".join(indent + " ".join(f"{v:9.4f}" for v in row[:3]) + f" {row[3]:10.2f}" for row in np.asarray(T))
-
-
-def pose_command(a, log=print) -> dict:
-    """``geo6dpose pose``: database + RGB-D image + camera + masks -> ``a.out`` (JSON) and an overlay PNG.
-
-    The JSON holds, per mask, ``T_cam_from_obj`` in mm and in m, the score, the fallback reason
-    (null when the geometric pipeline succeeded) and the estimator's statistics; plus the load
-    and estimation times (s) and the inputs used. Both outputs are written atomically.
-    """
-    import time
-
-    from geo6dpose.api import Geo6DPose
-    from geo6dpose.config import InferenceConfig
-    from geo6dpose.io import write_json
-    from geo6dpose.provenance import provenance
-
-    t0 = time.perf_counter()
-    rgb = read_rgb_file(a.rgb)
-    depth = read_depth_file(a.depth)
-    mask_paths = [Path(p) for p in a.mask]
-    masks = [read_mask_file(p) for p in mask_paths]
-    cam = Camera(parse_K(a.K)) if a.K else read_camera_json(a.camera)
-    k_source = "--K" if a.K else Path(a.camera)
-    if a.depth_scale is not None:
-        scale, scale_flag = float(a.depth_scale), "--depth-scale"
-    elif cam.depth_scale is not None:
-        scale, scale_flag = cam.depth_scale, f"depth_scale ({a.camera})"
-    else:
-        scale, scale_flag = 1.0, "--depth-scale (default 1)"
-    sources = {"rgb": Path(a.rgb), "depth": Path(a.depth), "K": k_source, "K_size": cam.size, "masks": mask_paths,
-               "depth_scale": scale_flag}
-    # the checks estimate() makes, here before the database and the backbone load
-    shape = rgb.shape[:2]
-    check_K(cam.K, shape, k_source, cam.size)
-    checked = check_masks(masks, shape, mask_paths)
-    check_depth(depth, shape, scale, checked, Path(a.depth), scale_flag)
-    est = Geo6DPose.load(a.templates, device=a.device, inference=InferenceConfig(refine=a.refine))
-    t_load = time.perf_counter() - t0
-    poses = est.estimate(rgb, depth, cam.K, masks, depth_scale=scale, sources=sources)
-    t_est = time.perf_counter() - t0 - t_load
-    stages = poses[0].timings_s
-    record = {
-        "templates": str(a.templates), "rgb": str(a.rgb), "depth": str(a.depth), "depth_scale_mm_per_unit": scale,
-        "K": cam.K.tolist(), "K_source": str(k_source),
-        "object": {k: est.info.get(k) for k in ("mesh", "units", "diameter_mm")},
-        "backbone": est.backbone.name, "backbone_weights": est.backbone.weights_label, "device": a.device,
-        "poses": [{"mask": str(m), **p.to_dict()} for m, p in zip(mask_paths, poses)],
-        "timing_s": {"load": t_load, "estimate": t_est, "stages": {k: v for k, v in stages.items() if k != "total"}},
-    }
-    overlay = None
-    if a.overlay:
-        overlay = write_png(a.overlay, est.overlay(rgb, cam.K, poses, checked))
-    record["timing_s"]["total"] = time.perf_counter() - t0
-    record.update(provenance())
-    write_json(a.out, record)
-    for m, p in zip(mask_paths, poses):
-        head = (f"FALLBACK ({p.fallback}): the pose is a guess" if p.fallback else
-                f"{p.n_inliers} inliers of {p.n_correspondences} matches, WAE {p.wae_mm:.2f} mm")
-        log(f"{m}: score {p.score:.3f}, {head}\n  T_cam_from_obj (R | t mm):\n{_fmt_T(p.T_cam_from_obj)}")
-    busy = ", ".join(f"{k} {v:.2f}" for k, v in stages.items() if k != "total" and v > 0.005)
-    log(f"wrote {a.out}" + (f" and {overlay}" if overlay else "") + f" in {record['timing_s']['total']:.1f} s "
-        f"(inputs, database and backbone {t_load:.1f} s; estimate {t_est:.2f} s: {busy})")
-    return record

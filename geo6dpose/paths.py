@@ -2,7 +2,7 @@
 
 Datasets: ``$GEO6D_DATASETS`` or ``<repo>/data/bop`` (where ``make data`` puts them); the CNOS
 detections of dataset ``name`` at ``<root>/detections/cnos-fastsam/cnos-fastsam_<name>-test.json``.
-Caches: ``$GEO6D_CACHE`` or ``<repo>/.cache`` (git-ignored). Caches are keyed by config hashes, so
+Weights: ``$GEO6D_WEIGHTS`` or ``~/.cache/geo6dpose/weights``. Caches: ``$GEO6D_CACHE`` or ``<repo>/.cache`` (git-ignored). Caches are keyed by config hashes, so
 sharing them never mixes results of different configs.
 """
 from __future__ import annotations
@@ -30,6 +30,11 @@ def detections_relpath(name: str) -> str:
 def detections_path(root: str | Path, name: str) -> Path:
     """The CNOS detections file of dataset ``name`` under datasets root ``root``."""
     return Path(root) / detections_relpath(name)
+
+
+def weights_dir() -> Path:
+    """Backbone weights: ``$GEO6D_WEIGHTS`` (when set and non-empty), else ``~/.cache/geo6dpose/weights``."""
+    return Path(os.environ.get("GEO6D_WEIGHTS") or Path.home() / ".cache" / "geo6dpose" / "weights").expanduser()
 
 
 def cache_dir() -> Path:

@@ -54,32 +54,32 @@ def git_revision() -> str | None:
         return None
 
 
-# Library files that only present or schedule results (book pages, labels, the paper's numbers,
-# the CLI, plots, benchmarks): editing them cannot change a run's numbers.
-PRESENTATION_ONLY = frozenset({
-    "__main__.py", "cli.py", "viz.py", "demo.py",
-    "experiments/bench.py", "experiments/book_build.py", "experiments/book_helpers.py",
-    "experiments/book_offline.py", "experiments/labels.py", "experiments/paper.py", "experiments/probe.py",
-    "experiments/ray_grid.py", "experiments/sweep.py", "experiments/consistency.py", "experiments/fidelity.py",
-    "experiments/tables.py",
-})
+# The folders of the package that present, schedule or diagnose results (the command line, the
+# tables, labels, paper numbers and book tooling, the benchmarks and diagnostics): editing a file
+# there cannot change a run's numbers. Every other module and shader is part of the fingerprint,
+# so a new module that computes results is covered without being listed.
+PRESENTATION_FOLDERS = frozenset({"cli", "report", "diagnostics"})
+
+
+def fingerprinted(rel: str) -> bool:
+    """Whether the package file ``rel`` (``"inference/wae.py"``) enters :func:`code_fingerprint`."""
+    return rel.endswith((".py", ".vert", ".frag")) and rel.split("/", 1)[0] not in PRESENTATION_FOLDERS
 
 
 @functools.lru_cache(maxsize=4)
 def code_fingerprint(root: str | None = None) -> str:
-    """12 hex digits of the library source that computes results (every ``.py`` and shader of the
-    package at ``root``, default this one, but :data:`PRESENTATION_ONLY`). Part of every run-cache
-    key, so a result cached by other code is recomputed instead of being shown as this code's."""
+    """12 hex digits of the library source that computes results (every file of the package at
+    ``root``, default this one, that :func:`fingerprinted` admits). Part of every run-cache key,
+    so a result cached by other code is recomputed instead of being shown as this code's."""
     root = root or os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
         for name in sorted(filenames):
             rel = os.path.relpath(os.path.join(dirpath, name), root).replace(os.sep, "/")
-            if rel in PRESENTATION_ONLY or not name.endswith((".py", ".vert", ".frag")):
-                continue
-            with open(os.path.join(dirpath, name), "rb") as f:
-                h.update(rel.encode() + b"\0" + f.read() + b"\0")
+            if fingerprinted(rel):
+                with open(os.path.join(dirpath, name), "rb") as f:
+                    h.update(rel.encode() + b"\0" + f.read() + b"\0")
     return h.hexdigest()[:12]
 
 

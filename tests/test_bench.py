@@ -8,7 +8,7 @@ import math
 import pytest
 
 from geo6dpose.errors import ConfigError
-from geo6dpose.experiments.bench import STAGE_NAMES, bench_command, record, vit_flops
+from geo6dpose.diagnostics.bench import STAGE_NAMES, bench_command, record, vit_flops
 
 
 def test_vit_flops_counts_the_vit_b_shapes():

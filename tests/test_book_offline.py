@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from geo6dpose.experiments import book_offline as bo
+from geo6dpose.report import book_offline as bo
 
 PAGES = list(bo.SAMPLE_PAGES)  # 03 (Sec. 3.4) and 04 (Sec. 3.5): inline and display maths
 CDN_MATHJAX = "https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js"  # Jupyter Book's default
@@ -113,7 +113,7 @@ def test_offline_screenshot(chromium, html, tmp_path):
 
 
 def test_book_build_fails_when_a_page_loads_from_outside(tmp_path, monkeypatch, capsys):
-    from geo6dpose.experiments import book_build
+    from geo6dpose.report import book_build
 
     html = tmp_path / "_build" / "html"
     html.mkdir(parents=True)

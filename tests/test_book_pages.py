@@ -21,7 +21,7 @@ def page_table(text: str, row: re.Pattern) -> list[str]:
 
 
 def toc_notebooks() -> list[str]:
-    from geo6dpose.experiments.book_build import BOOK, toc_files
+    from geo6dpose.report.book_build import BOOK, toc_files
 
     return [f.split("/", 1)[1] for f in toc_files(BOOK / "_toc.yml") if f.startswith("notebooks/")]
 

@@ -26,7 +26,7 @@ def run_cli(*args, check=True):
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from geo6dpose.synthetic import SceneConfig, generate_dataset
+    from geo6dpose.datagen.synthetic import SceneConfig, generate_dataset
 
     root = tmp_path_factory.mktemp("datasets")
     generate_dataset(root, "synth", cfg=SceneConfig(n_scenes=1, images_per_scene=1, seed=1, width=320, height=240))

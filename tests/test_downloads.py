@@ -403,7 +403,7 @@ def test_datasets_root_precedence(tmp_path, monkeypatch):
     assert registry.datasets_root() == tmp_path / "env"
     assert registry.datasets_root(tmp_path / "arg") == tmp_path / "arg"
     monkeypatch.delenv("GEO6D_DATASETS")
-    assert registry.datasets_root() == registry.REPO_ROOT / "data" / "bop"
+    assert registry.datasets_root() == registry.REPO / "data" / "bop"
 
 
 def test_gated_weights_fail_clearly_and_accept_a_local_folder(tmp_path, monkeypatch, capsys):

@@ -17,11 +17,11 @@ from geo6dpose.bop import scoring as S
 from geo6dpose.bop.dataset import BopDataset, Target
 from geo6dpose.bop.detections import Detection, save_cnos_detections
 from geo6dpose.bop.results import ResultTable, read_results_csv
-from geo6dpose.cli import build_parser, main
+from geo6dpose.cli import build_parser, estimate_from_args, main
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig
 from geo6dpose.errors import ConfigError, DataError
 from geo6dpose.inference import estimator as E
-from geo6dpose.inference.runner import estimate_command, estimate_dataset, load_estimator
+from geo6dpose.inference.runner import estimate_dataset, load_estimator
 
 OBJS = [1, 3]  # the objects of the scene's targets (object 3 has 4 instances per image)
 
@@ -34,7 +34,7 @@ def small_onboarding() -> OnboardingConfig:
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     from geo6dpose.onboarding.onboard import onboard_dataset
-    from geo6dpose.synthetic import SceneConfig, generate_dataset
+    from geo6dpose.datagen.synthetic import SceneConfig, generate_dataset
 
     root = tmp_path_factory.mktemp("estimate_flags")
     generate_dataset(root, "synth", cfg=SceneConfig(n_scenes=1, images_per_scene=2, seed=1, width=320, height=240))
@@ -48,7 +48,7 @@ def estimate(synth, out: Path, *args) -> dict:
     root, _, tpl = synth
     a = build_parser().parse_args(["estimate", "--dataset-root", str(root), "--dataset", "synth",
                                    "--templates", str(tpl), "--out", str(out), *map(str, args)])
-    return estimate_command(a)
+    return estimate_from_args(a)
 
 
 def images_of(table: ResultTable) -> set:
@@ -212,7 +212,7 @@ def test_demo_falls_back_to_a_synthetic_scene(synth, tmp_path, monkeypatch):
     estimated (here with its CNOS-format detections and ICP), scored and drawn. Scene size and
     template count are shrunk for the test; the code path is the command's."""
     import geo6dpose.demo as D
-    import geo6dpose.synthetic as SY
+    import geo6dpose.datagen.synthetic as SY
 
     monkeypatch.setenv("GEO6D_SHARED_DATA", str(tmp_path / "no_shared_data"))
     monkeypatch.setenv("GEO6D_CACHE", str(tmp_path / "cache"))

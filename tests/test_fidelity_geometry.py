@@ -16,9 +16,8 @@ from scipy.spatial import cKDTree
 
 from geo6dpose.bop import protocols
 from geo6dpose.bop.dataset import BopDataset
-from geo6dpose.camera import CameraIntrinsics
 from geo6dpose.config import InferenceConfig, OnboardingConfig
-from geo6dpose.experiments.consistency import measure_consistency, summarise
+from geo6dpose.diagnostics.consistency import measure_consistency, summarise
 from geo6dpose.features.patches import patch_centres
 from geo6dpose.inference.crop import crop_camera, scene_patch_points
 from geo6dpose.onboarding.templates import (TEST_DEPTH_RANGE_MM, scene_distance, template_camera, template_focal,
@@ -84,7 +83,10 @@ def test_scene_distance_sources(tmp_path):
 
     z, src = scene_distance(Named("lmo"))
     assert z == pytest.approx((346.31 + 1499.84) / 2) and "bop_toolkit" in src
-    assert scene_distance(Named("itodd"))[0] is None  # ITODD's test GT is withheld: the paper rule applies
+    # ITODD's test GT is withheld, but bop_toolkit publishes its depth range (BOP_TOOLKIT_REVISION)
+    assert scene_distance(Named("itodd"))[0] == pytest.approx((638.38 + 775.97) / 2)
+    z, why = scene_distance(Named("own-scans"))  # no table entry, no generator settings: paper rule
+    assert z is None and "scene_distance_mm" in why
 
 
 def _surface_distances(ds, gts, priors, patch_size):

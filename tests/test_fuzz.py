@@ -33,7 +33,7 @@ from geo6dpose.inference.estimator import Geo6DPoseEstimator, InstanceInput, Obj
 from geo6dpose.onboarding.onboard import onboard_object
 from geo6dpose.onboarding.templates import model_centre
 from geo6dpose.render import Renderer
-from geo6dpose.synthetic import procedural_objects
+from geo6dpose.datagen.objects import procedural_objects
 
 K0 = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
 W, H = 640, 480

@@ -24,7 +24,8 @@ import pytest
 pytest.importorskip("ray")
 
 from geo6dpose.bop.results import ResultTable, read_results_csv, write_results_csv  # noqa: E402
-from geo6dpose.experiments import grid, ray_grid, tables, tasks  # noqa: E402
+from geo6dpose.experiments import grid, ray_grid, tasks  # noqa: E402
+from geo6dpose.report import tables
 from geo6dpose.io import read_json  # noqa: E402
 
 OBJECTS = (2, 3)
@@ -33,7 +34,7 @@ CHUNK = 2  # 3 images per run -> 2 chunks
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory) -> grid.DataSource:
-    from geo6dpose.synthetic import SceneConfig, detections_filename, generate_dataset
+    from geo6dpose.datagen.synthetic import SceneConfig, detections_filename, generate_dataset
 
     root = tmp_path_factory.mktemp("data")
     generate_dataset(root, "synth", cfg=SceneConfig(n_scenes=1, images_per_scene=3, seed=3, width=320, height=240,
@@ -206,7 +207,7 @@ def test_dry_run_full_without_data(tmp_path, monkeypatch):
     """``make tables DRY_RUN=1 GEO6D_SUBSET=full`` with no BOP data: every dataset named missing,
     every row says why it cannot run, times estimated from the BOP'19 target counts."""
     monkeypatch.setenv("GEO6D_DATASETS", str(tmp_path / "nothing"))
-    text = ray_grid.dry_run_command(tmp_path / "results", "all", "full", log=lambda *a: None)
+    text = grid.dry_run(tmp_path / "results", "all", "full", log=lambda *a: None)
     assert "datasets missing: lmo, tless, tudl, icbin, itodd, hb, ycbv" in text
     for t in tables.CAPTIONS:
         assert f"Table {t}:" in text

@@ -1,5 +1,5 @@
 """Honest labels: no caption or row label claims "reproduced", CNOS or a DINO backbone for a run
-that used GT masks or the weight-free classical backbone (``geo6dpose.experiments.labels``).
+that used GT masks or the weight-free classical backbone (``geo6dpose.report.labels``).
 
 Checked on what the book shows: the experiment grid's row labels and table captions (every table,
 both subsets, with and without DINO weights) and the notebooks' Markdown and figure captions.
@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from geo6dpose.experiments import grid, labels, tables
-from geo6dpose.experiments.labels import RunFacts, label_problems
+from geo6dpose.experiments import grid
+from geo6dpose.report import labels, tables
+from geo6dpose.report.labels import RunFacts, label_problems
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.md"))
@@ -153,7 +154,7 @@ def test_book_helper_labels_what_ran():
     import matplotlib
 
     matplotlib.use("Agg")
-    from geo6dpose.experiments import book_helpers
+    from geo6dpose.report import book_helpers
 
     specs = grid.with_weight_free_standins(grid.table_specs("6", ["lmo"], "tiny"), lambda b: b == grid.CLASSICAL)
     recs = [grid.RunRecord(s, "done", {"bop19_average_recall": 0.5}, 0.2, 1) if s.backbone == grid.CLASSICAL
@@ -174,7 +175,7 @@ def test_glue_paper_vs_ours_prints_and_glues_what_the_page_shows(capsys):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from geo6dpose.experiments import book_helpers
+    from geo6dpose.report import book_helpers
 
     specs = grid.with_weight_free_standins(grid.table_specs("2", ["lmo"], "tiny"), lambda b: b == grid.CLASSICAL)
     recs = [grid.RunRecord(s, "done", {"bop19_average_recall": 0.5}, 0.2, 1) if s.backbone == grid.CLASSICAL
@@ -214,7 +215,7 @@ def _generated_captions(key: str) -> list[str]:
     """Every caption ``book_helpers`` may glue under ``key`` (``table6-caption``): each table's
     ``tables.table_caption`` for both subsets, with and without weights, and with no run done.
     Any other key: no known text (a caption leaning on it must name both itself)."""
-    from geo6dpose.experiments import book_helpers
+    from geo6dpose.report import book_helpers
 
     t = next((t for t in tables.CAPTIONS if book_helpers.glue_keys(t)["caption"] == key), None)
     if t is None:
@@ -277,7 +278,7 @@ def test_caption_check_accepts_a_caption_that_names_both(caption):
 @pytest.mark.parametrize("t", list(tables.CAPTIONS))
 def test_generated_table_captions_name_backbone_and_data(t):
     """What ``{glue:text}`tableN-caption``` shows, in every case (subset, weights, nothing run)."""
-    from geo6dpose.experiments import book_helpers
+    from geo6dpose.report import book_helpers
 
     assert caption_gaps(f"{{glue:text}}`{book_helpers.glue_keys(t)['caption']}`") == []
 
@@ -294,7 +295,7 @@ _GLUE_USE = re.compile(r"\{glue:figure\}\s+(\S+)|\{glue:text\}`([^`:]+)")
 def test_table_pages_use_the_helper_and_its_glue_keys():
     """Pages 05-10 build their chart and table with the one helper (no copied code), and every
     glue key their directives show is one the helper glues (an unknown key fails the -W build)."""
-    from geo6dpose.experiments import book_helpers
+    from geo6dpose.report import book_helpers
 
     pages = {p.stem: p.read_text() for p in NOTEBOOKS}
     table_pages = {s: txt for s, txt in pages.items() if "book_helpers.glue_paper_vs_ours(" in txt}

@@ -1,4 +1,4 @@
-"""LM-O real RGB, rendered depth (geo6dpose.lmo_rgb, data_scripts/make_lmo_rgb.py)."""
+"""LM-O real RGB, rendered depth (geo6dpose.datagen.lmo_rgb, data_scripts/make_lmo_rgb.py)."""
 from __future__ import annotations
 
 import json
@@ -10,7 +10,7 @@ import pytest
 from geo6dpose.bop import protocols
 from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.errors import DataError
-from geo6dpose.lmo_rgb import LABEL, available_images, build_lmo_rgb, is_rendered_depth
+from geo6dpose.datagen.lmo_rgb import LABEL, available_images, build_lmo_rgb, is_rendered_depth
 
 from data_scripts import make_lmo_rgb
 

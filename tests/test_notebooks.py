@@ -39,7 +39,7 @@ def _shared_cache_lock():
 
 
 def test_every_notebook_is_in_the_book():
-    from geo6dpose.experiments.book_build import BOOK, toc_files
+    from geo6dpose.report.book_build import BOOK, toc_files
 
     listed = set(toc_files(BOOK / "_toc.yml"))
     assert NOTEBOOKS, "no notebooks found"
@@ -87,7 +87,8 @@ def check_table_against_runs(rows: list[dict], out_dirs: list[str | None]) -> in
 
 
 def test_table_check_catches_a_table_that_is_not_its_run_record(tmp_path):
-    from geo6dpose.experiments import grid, tables
+    from geo6dpose.experiments import grid
+    from geo6dpose.report import tables
     from geo6dpose.io import write_json
 
     spec = grid.table_specs("6", ["lmo"], "tiny")[0]

@@ -12,7 +12,7 @@ from geo6dpose.onboarding.database import TemplateDatabase
 from geo6dpose.onboarding.onboard import onboard_dataset, onboard_object
 from geo6dpose.onboarding.templates import model_centre, render_templates, template_camera, template_poses
 from geo6dpose.render import Renderer
-from geo6dpose.synthetic import procedural_objects
+from geo6dpose.datagen.objects import procedural_objects
 
 from oracle import OracleBackbone, oracle_onboarding
 

@@ -61,7 +61,7 @@ def test_a_source_is_a_dataset_or_a_mesh():
 def test_an_onboarded_object_records_its_key(tmp_path):
     """``object.json``'s key (what ``onboard-mesh`` compares to reuse a folder) is the pinned layout."""
     from geo6dpose.io import file_digest
-    from geo6dpose.synthetic import procedural_objects, write_ply
+    from geo6dpose.datagen.objects import procedural_objects, write_ply
 
     mesh = procedural_objects()[1]
     write_ply(tmp_path / "m.ply", mesh)

@@ -149,7 +149,7 @@ def test_python_api(scene, database, shared_data, tmp_path):
     assert img.shape == v.rgb.shape and (img != v.rgb).any()
 
     # from_mesh -> save -> load: a textured box given in metres, 10 templates at a 500 mm working distance
-    from geo6dpose.synthetic import make_box, procedural_texture, write_ply
+    from geo6dpose.datagen.objects import make_box, procedural_texture, write_ply
 
     box = make_box((0.09, 0.06, 0.035), procedural_texture(np.random.default_rng(0), 64))
     write_ply(tmp_path / "box_m.ply", box)
@@ -194,7 +194,7 @@ def _box_files(tmp_path: Path, size_mm=(90.0, 60.0, 35.0)) -> tuple[Path, Path]:
     import trimesh
     from PIL import Image
 
-    from geo6dpose.synthetic import make_box, procedural_texture
+    from geo6dpose.datagen.objects import make_box, procedural_texture
 
     box = make_box(size_mm, procedural_texture(np.random.default_rng(0), 64))
     vis = trimesh.visual.TextureVisuals(uv=box.uv, image=Image.fromarray(box.texture))
@@ -229,7 +229,7 @@ def _cli_error(argv, capsys) -> str:
 
 def test_onboard_mesh_errors(tmp_path, shared_data, capsys):
     from geo6dpose.mesh import Mesh
-    from geo6dpose.synthetic import write_ply
+    from geo6dpose.datagen.objects import write_ply
 
     bad = tmp_path / "broken.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")

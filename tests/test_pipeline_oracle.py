@@ -10,7 +10,7 @@ from geo6dpose.inference.estimator import Geo6DPoseEstimator, InstanceInput, Obj
 from geo6dpose.onboarding.onboard import onboard_object
 from geo6dpose.onboarding.templates import model_centre
 from geo6dpose.render import Renderer
-from geo6dpose.synthetic import procedural_objects
+from geo6dpose.datagen.objects import procedural_objects
 from scipy.spatial.transform import Rotation
 
 from oracle import FLAT, OracleBackbone, coordinate_coloured, oracle_onboarding

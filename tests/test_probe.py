@@ -1,4 +1,4 @@
-"""The ablation pages' probe (geo6dpose.experiments.probe) against the estimator it mirrors."""
+"""The ablation pages' probe (geo6dpose.diagnostics.probe) against the estimator it mirrors."""
 from dataclasses import replace
 
 import numpy as np
@@ -7,11 +7,11 @@ import pytest
 from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.bop.protocols import build_priors
 from geo6dpose.experiments import grid
-from geo6dpose.experiments.probe import probe_instance, scene_stage, scores_at_dims
+from geo6dpose.diagnostics.probe import probe_instance, scene_stage, scores_at_dims
 from geo6dpose.inference.estimator import InstanceInput
 from geo6dpose.inference.runner import load_estimator
 from geo6dpose.io import read_json
-from geo6dpose.lmo_rgb import available_images, build_lmo_rgb
+from geo6dpose.datagen.lmo_rgb import available_images, build_lmo_rgb
 from geo6dpose.onboarding.onboard import onboard_dataset
 
 

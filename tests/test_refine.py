@@ -8,7 +8,6 @@
 * the real LM-O image 3 with GT masks: perturbed GT poses of the visible objects get closer to GT.
 """
 import os
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,7 +22,7 @@ from geo6dpose.inference.refine import (IcpParams, facing_camera, icp_point_to_p
                                         refine_pose, surface_samples)
 from geo6dpose.inference.wae import weighted_alignment_error
 from geo6dpose.render import Renderer
-from geo6dpose.synthetic import procedural_objects
+from geo6dpose.datagen.objects import procedural_objects
 
 K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])
 W, H = 640, 480

@@ -7,7 +7,7 @@ as a user would:
 
 1. ``make data DATASETS="lmo tless tudl icbin itodd hb ycbv"`` (twice: the second run fetches
    nothing), with the test-only ``GEO6D_URL_BASE`` / ``GEO6D_TEST_HASHES`` (``registry.py``);
-2. Tables 1 and 2 with ``GEO6D_SUBSET=full`` through ``tables.tables_command`` before the weights
+2. Tables 1 and 2 with ``GEO6D_SUBSET=full`` through ``grid.make_tables`` before the weights
    are there: every DINOv2-B row says so and its weight-free stand-in runs, on every dataset;
 3. ``make weights`` and Table 1's LM-O row on the ViT-B path from the downloaded checkpoint.
 
@@ -100,14 +100,14 @@ def _rows(path: Path) -> list[str]:
 
 @pytest.mark.slow
 def test_tables_1_and_2_run_every_row_on_the_rehearsal_data(rehearsal, monkeypatch):
-    from geo6dpose.experiments import grid, tables
+    from geo6dpose.experiments import grid
 
     for k, v in rehearsal["env"].items():
         if k.startswith("GEO6D_"):
             monkeypatch.setenv(k, v)
     out = rehearsal["base"] / "results"
     t0 = time.perf_counter()
-    done = tables.tables_command(out, tables="1,2", subset="full", log=lambda *a: None)
+    done = grid.make_tables(out, "1,2", "full", executor="serial", log=lambda *a: None)
     rehearsal["times"]["tables 1,2 (weight-free stand-ins)"] = time.perf_counter() - t0
     absent = "not run: dinov2_vitb14 weights absent (make weights BACKBONE=dinov2_vitb14)"
     for table, recs in done.items():

@@ -10,8 +10,8 @@ import pytest
 from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.bop.protocols import build_priors
 from geo6dpose.config import BackboneConfig, OnboardingConfig
-from geo6dpose.experiments import sweep as SW
-from geo6dpose.synthetic import DetectionNoise, SceneConfig, detections_filename, generate_dataset
+from geo6dpose.diagnostics import sweep as SW
+from geo6dpose.datagen.synthetic import DetectionNoise, SceneConfig, detections_filename, generate_dataset
 
 NAME = "sweeptest"
 # What `geo6dpose sweep --alpha 60 --delta 120` builds: the CLI test then reuses the onboarding.

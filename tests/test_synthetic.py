@@ -14,9 +14,10 @@ from geo6dpose.bop.detections import load_cnos_detections
 from geo6dpose.errors import ConfigError
 from geo6dpose.mesh import Mesh, load_ply
 from geo6dpose.render import Renderer
-from geo6dpose.synthetic import (SceneConfig, convex_polygons_overlap, detections_filename,
-                                 generate_dataset, instance_gt, make_box, make_cylinder, make_torus,
-                                 procedural_objects, procedural_texture, write_models)
+from geo6dpose.datagen.objects import (make_box, make_cylinder, make_torus, procedural_objects, procedural_texture,
+                                       write_models)
+from geo6dpose.datagen.synthetic import (SceneConfig, convex_polygons_overlap, detections_filename,
+                                         generate_dataset, instance_gt)
 
 SMALL = SceneConfig(n_scenes=1, images_per_scene=2, width=320, height=240, seed=3)
 

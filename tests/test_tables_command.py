@@ -1,4 +1,4 @@
-"""``geo6dpose tables`` (tables.tables_command): rendering, run-cache keys and stand-in rows, on fake
+"""``geo6dpose tables`` (grid.make_tables): rendering, run-cache keys and stand-in rows, on fake
 data sources and a monkeypatched ``run`` / estimator, so no onboarding or evaluation happens."""
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import pytest
 
 from geo6dpose.cli import main
 from geo6dpose.experiments import grid as G
-from geo6dpose.experiments import tables
+from geo6dpose.experiments import specs as S
+from geo6dpose.report import tables
 from geo6dpose.io import write_json
 
 
@@ -30,7 +31,7 @@ def fake_grid(monkeypatch):
         return G.RunRecord(spec, "done", {"bop19_average_recall": ar}, 0.5 + len(calls) / 1000, 1)
 
     monkeypatch.setattr(G, "data_sources", fake_sources)
-    monkeypatch.setattr(G, "weights_available", lambda b: b == G.CLASSICAL)
+    monkeypatch.setattr(S, "weights_available", lambda b: b == G.CLASSICAL)
     monkeypatch.setattr(G, "run", fake_run)
     monkeypatch.delenv(G.TEST_SCALE_ENV, raising=False)
     return calls
@@ -42,7 +43,7 @@ def _table_lines(md: str) -> list[list[str]]:
 
 
 def test_tables_command_writes_markdown_and_latex_of_every_run(fake_grid, tmp_path):
-    done = tables.tables_command(out=tmp_path, tables="2,6", subset="tiny", log=lambda *a: None)
+    done = G.make_tables(tmp_path, "2,6", "tiny", executor="serial", log=lambda *a: None)
     assert list(done) == ["2", "6"]
     for t, recs in done.items():
         md = (tmp_path / "tables" / f"table{t}.md").read_text()
@@ -66,7 +67,7 @@ def test_tables_command_writes_markdown_and_latex_of_every_run(fake_grid, tmp_pa
 
 
 def test_standin_rows_run_the_classical_backbone_without_paper_values(fake_grid, tmp_path):
-    recs = tables.tables_command(out=tmp_path, tables="6", subset="tiny", log=lambda *a: None)["6"]
+    recs = G.make_tables(tmp_path, "6", "tiny", executor="serial", log=lambda *a: None)["6"]
     dino = [r for r in recs if r.spec.backbone != G.CLASSICAL]
     standins = [r for r in recs if r.spec.backbone == G.CLASSICAL]
     assert dino and len(standins) == len(dino)  # one weight-free copy per DINO row
@@ -113,24 +114,24 @@ def test_run_returns_the_cached_record_without_recomputing(tmp_path, monkeypatch
     out = tmp_path / "runs" / spec.key("tiny")
     write_json(out / "run.json", {"status": "done", "scores": {"bop19_average_recall": 0.42},
                                   "time_per_image": 1.5, "n_images": 1})
-    monkeypatch.setattr(G, "skip_reason", lambda *a: pytest.fail("a cached run was planned again"))
+    monkeypatch.setattr(S, "skip_reason", lambda *a: pytest.fail("a cached run was planned again"))
     src = fake_sources("tiny", tmp_path)["lmo"]
     rec = G.run(spec, src, "tiny", tmp_path)
     assert rec.status == "done" and rec.ar == pytest.approx(42.0) and rec.out_dir == out
     # another subset is another key: not served from this cache
-    monkeypatch.setattr(G, "skip_reason", lambda *a: "not run: test")
+    monkeypatch.setattr(S, "skip_reason", lambda *a: "not run: test")
     assert G.run(spec, src, "full", tmp_path).status == "not run: test"
 
 
 def test_skip_reasons(tmp_path, monkeypatch):
     src = fake_sources("tiny", tmp_path)["lmo"]
     spec = G.table_specs("6", ["lmo"], "tiny")[0]
-    monkeypatch.setattr(G, "weights_available", lambda b: False)
+    monkeypatch.setattr(S, "weights_available", lambda b: False)
     assert G.skip_reason(spec, src, "tiny") == \
         f"not run: {spec.backbone} weights absent (make weights BACKBONE={spec.backbone})"
     dense = replace(spec, onboarding=replace(spec.onboarding, alpha_deg=10.0))
     assert "exceeds the tiny subset's CI budget" in G.skip_reason(dense, src, "tiny")
-    monkeypatch.setattr(G, "weights_available", lambda b: True)
+    monkeypatch.setattr(S, "weights_available", lambda b: True)
     assert G.skip_reason(replace(spec, protocol="cnos-tgt"), src, "tiny") == "not run: no CNOS detections (fake)"
 
 
@@ -149,13 +150,18 @@ def test_run_cache_keys_follow_the_code_that_computes_results(tmp_path, monkeypa
     pkg = tmp_path / "geo6dpose"
     shutil.copytree(Path(provenance.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__"))
     before = provenance.code_fingerprint(str(pkg))
-    (pkg / "experiments" / "labels.py").write_text("# reworded\n", encoding="utf-8")
+    (pkg / "report" / "labels.py").write_text("# reworded\n", encoding="utf-8")
     assert provenance.code_fingerprint.__wrapped__(str(pkg)) == before
+    (pkg / "diagnostics" / "new_probe.py").write_text("x = 1\n")  # presentation folders by rule
+    assert provenance.code_fingerprint.__wrapped__(str(pkg)) == before
+    (pkg / "datagen" / "new_scenes.py").write_text("x = 1\n")  # a new computing module, listed nowhere
+    with_new = provenance.code_fingerprint.__wrapped__(str(pkg))
+    assert with_new != before
     wae = pkg / "inference" / "wae.py"
     wae.write_text(wae.read_text() + "\n# changed\n")
-    assert provenance.code_fingerprint.__wrapped__(str(pkg)) != before
+    assert provenance.code_fingerprint.__wrapped__(str(pkg)) not in (before, with_new)
 
     spec = G.table_specs("1", ["lmo"], "tiny")[0]
     k = spec.key("tiny")
-    monkeypatch.setattr(G, "code_fingerprint", lambda: "other-code")
+    monkeypatch.setattr(S, "code_fingerprint", lambda: "other-code")
     assert spec.key("tiny") != k

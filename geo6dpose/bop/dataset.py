@@ -51,6 +51,9 @@ class DatasetSpec:
         vsd_delta: VSD misalignment tolerance delta (mm).
         image_size: (width, height) of the test images, or None when unknown.
         split_type: suffix of the test split folder (T-LESS/HB ``test_primesense``), or None.
+        title: the dataset's name as papers print it (``LM-O``).
+        bop19_targets: (images, instances, objects) of its BOP'19 test targets (Hodan et al., BOP
+            challenge 2019/2020), for plans made while the dataset is absent; None when unknown.
     """
 
     modality: str = "rgb"
@@ -61,17 +64,21 @@ class DatasetSpec:
     vsd_delta: float = 15.0
     image_size: tuple[int, int] | None = None
     split_type: str | None = None
+    title: str = ""
+    bop19_targets: tuple[int, int, int] | None = None
 
 
+#: The seven BOP core datasets, in the paper's column order.
 DATASET_SPECS: dict[str, DatasetSpec] = {
-    "lmo": DatasetSpec(image_size=(640, 480)),
-    "tless": DatasetSpec(image_size=(720, 540), split_type="primesense", models="models_cad"),
-    "tudl": DatasetSpec(image_size=(640, 480)),
-    "icbin": DatasetSpec(image_size=(640, 480)),
+    "lmo": DatasetSpec(image_size=(640, 480), title="LM-O", bop19_targets=(200, 1445, 8)),
+    "tless": DatasetSpec(image_size=(720, 540), split_type="primesense", models="models_cad", title="T-LESS",
+                         bop19_targets=(1000, 6423, 30)),
+    "tudl": DatasetSpec(image_size=(640, 480), title="TUD-L", bop19_targets=(600, 600, 3)),
+    "icbin": DatasetSpec(image_size=(640, 480), title="IC-BIN", bop19_targets=(150, 2176, 2)),
     "itodd": DatasetSpec(modality="gray", image_ext=".tif", depth_ext=".tif", vsd_delta=5.0,
-                         image_size=(1280, 960)),
-    "hb": DatasetSpec(image_size=(640, 480), split_type="primesense"),
-    "ycbv": DatasetSpec(image_size=(640, 480)),
+                         image_size=(1280, 960), title="ITODD", bop19_targets=(721, 3041, 28)),
+    "hb": DatasetSpec(image_size=(640, 480), split_type="primesense", title="HB", bop19_targets=(300, 1630, 33)),
+    "ycbv": DatasetSpec(image_size=(640, 480), title="YCB-V", bop19_targets=(900, 4123, 21)),
 }
 
 

@@ -1,6 +1,8 @@
 """Command line: thin wrappers that parse, call the library, and print.
 
 Errors a user can fix (:class:`geo6dpose.errors.Geo6DError`) print one line and exit 2.
+Each command imports what it runs inside its function: ``geo6dpose --help`` and a bad argument
+answer without importing torch, Ray or pyrender (seconds on this machine).
 """
 from __future__ import annotations
 
@@ -60,10 +62,20 @@ def cmd_features(a) -> int:
     return 0
 
 
-def cmd_estimate(a) -> int:
-    from geo6dpose.inference.runner import estimate_command
+def estimate_from_args(a) -> dict:
+    """The ``estimate`` arguments -> :func:`geo6dpose.inference.runner.run_estimate`; its side-file dict."""
+    from geo6dpose.config import InferenceConfig
+    from geo6dpose.inference.runner import run_estimate
 
-    estimate_command(a)
+    return run_estimate(a.dataset, a.templates, a.out, dataset_root=a.dataset_root, split=a.split,
+                        detections=a.detections, protocol=a.protocol, targets=a.targets, max_images=a.max_images,
+                        size_gate=a.size_gate,
+                        inference=InferenceConfig(selector=a.selector, top_k=a.top_k, device=a.device,
+                                                  refine=a.refine))
+
+
+def cmd_estimate(a) -> int:
+    estimate_from_args(a)
     return 0
 
 
@@ -87,56 +99,62 @@ def cmd_demo(a) -> int:
 
 
 def cmd_tables(a) -> int:
-    from geo6dpose.errors import ConfigError
-    from geo6dpose.experiments import ray_grid
-    from geo6dpose.experiments.tables import tables_command
+    from geo6dpose.experiments import grid, tasks
 
-    chunk = a.chunk_images or ray_grid.tasks.CHUNK_IMAGES
-    if chunk < 1:
-        raise ConfigError(f"--chunk-images must be >= 1, got {chunk}")
+    chunk = a.chunk_images if a.chunk_images is not None else tasks.CHUNK_IMAGES
     if a.dry_run:
-        ray_grid.dry_run_command(Path(a.out), tables=a.tables, subset=a.subset, chunk_images=chunk, device=a.device)
-    elif a.serial:
-        if a.device != "cpu":
-            raise ConfigError("--device applies to the Ray path; --serial runs on the CPU")
-        tables_command(out=Path(a.out), tables=a.tables, subset=a.subset)
+        grid.dry_run(Path(a.out), a.tables, a.subset, chunk_images=chunk, device=a.device)
     else:
-        ray_grid.tables_command_ray(Path(a.out), tables=a.tables, subset=a.subset, ray_address=a.ray_address,
-                                    chunk_images=chunk, device=a.device)
+        grid.make_tables(Path(a.out), a.tables, a.subset, executor="serial" if a.serial else "ray",
+                         ray_address=a.ray_address, chunk_images=chunk, device=a.device)
     return 0
 
 
 def cmd_bench(a) -> int:
-    from geo6dpose.experiments.bench import bench_command
+    from geo6dpose.diagnostics.bench import bench_command
 
     bench_command(out=Path(a.out), device=a.device, quick=a.quick)
     return 0
 
 
 def cmd_consistency(a) -> int:
-    from geo6dpose.experiments.consistency import consistency_command
+    from geo6dpose.bop.dataset import BopDataset
+    from geo6dpose.diagnostics.consistency import run_consistency
 
-    consistency_command(a)
+    ds = BopDataset(datasets_root(a.dataset_root), a.dataset, a.split)
+    run_consistency(ds, ["scene", "paper"] if a.rule == "both" else [a.rule], Path(a.out),
+                    max_instances=a.max_instances, progress=not a.quiet)
     return 0
 
 
 def cmd_sweep(a) -> int:
-    from geo6dpose.experiments.sweep import sweep_command
+    """Exit status 0 when no error was recorded, 1 otherwise."""
+    from dataclasses import replace
 
-    return sweep_command(a)
+    from geo6dpose.config import InferenceConfig, OnboardingConfig
+    from geo6dpose.diagnostics.sweep import backbone_config, run_sweep
+
+    protocols = tuple(p.strip() for p in a.protocols.split(",") if p.strip())
+    onboarding = replace(OnboardingConfig(), backbone=backbone_config(a.backbone), alpha_deg=a.alpha,
+                         delta_deg=a.delta)
+    s = run_sweep(a.out, a.datasets_root, protocols=protocols, max_images=a.max_images, onboarding=onboarding,
+                  inference=InferenceConfig(device=a.device))
+    return 1 if s["totals"]["errors"] else 0
 
 
 def cmd_onboard_mesh(a) -> int:
-    from geo6dpose.own_object import onboard_mesh_command
+    from geo6dpose.api import onboard_mesh
 
-    onboard_mesh_command(a)
+    onboard_mesh(a.mesh, a.units, a.out, _backbone_config(a), alpha_deg=a.alpha, delta_deg=a.delta,
+                 working_distance_mm=a.working_distance_mm, template_focal_px=a.template_focal, device=a.device)
     return 0
 
 
 def cmd_pose(a) -> int:
-    from geo6dpose.own_object import pose_command
+    from geo6dpose.api import pose_from_files
 
-    pose_command(a)
+    pose_from_files(a.templates, a.rgb, a.depth, a.mask, a.out, K=a.K, camera=a.camera, depth_scale=a.depth_scale,
+                    overlay=a.overlay, refine=a.refine, device=a.device)
     return 0
 
 

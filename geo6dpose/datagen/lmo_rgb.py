@@ -13,7 +13,7 @@ What the depth holds (the sensor model, :class:`RenderedDepthModel`):
   annotated shows its colour but not its depth, and the rendered visible masks then include the
   object's pixels behind it;
 * axial Gaussian noise ``sigma(z) = 1.2 + 1.9 (z / 1 m - 0.4)^2`` mm (Nguyen et al. 2012, the
-  Kinect model :class:`geo6dpose.synthetic.DepthNoise` uses), measurements dropped at depth edges
+  Kinect model :class:`geo6dpose.datagen.synthetic.DepthNoise` uses), measurements dropped at depth edges
   (flying pixels) and a Poisson number of elliptic holes;
 * rounded to whole mm and stored as 16-bit PNG with ``depth_scale`` 1.0, as LM-O's own.
 
@@ -40,7 +40,7 @@ from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.errors import DataError
 from geo6dpose.geometry import make_transform
 from geo6dpose.io import atomic_folder, read_json, write_json, write_png
-from geo6dpose.synthetic import DepthNoise, add_depth_noise
+from geo6dpose.datagen.synthetic import DepthNoise, add_depth_noise
 
 SCENE = 2
 LABEL = "LM-O real RGB, rendered depth"  # the one label every use of this data carries

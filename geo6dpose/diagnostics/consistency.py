@@ -33,6 +33,7 @@ from geo6dpose.bop.protocols import bop19_valid_gt
 from geo6dpose.config import OnboardingConfig
 from geo6dpose.geometry import make_transform
 from geo6dpose.inference.crop import crop_camera
+from geo6dpose.io import write_json
 from geo6dpose.onboarding.onboard import resolve_template_distance
 from geo6dpose.onboarding.templates import (model_centre, surface_to_centre_mm, template_camera, template_focal,
                                              template_poses)
@@ -212,25 +213,22 @@ def summarise(rows: list[InstanceConsistency], settings: dict) -> dict:
     return out
 
 
-def consistency_command(a) -> dict:
-    """``geo6dpose consistency``: one template rule (``--rule scene|paper``) or ``both``."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.io import write_json
-    from geo6dpose.paths import datasets_root
+def run_consistency(dataset, rules: list[str], out: Path, *, max_instances: int | None = None,
+                    progress: bool = True, log=print) -> dict:
+    """``geo6dpose consistency``: the summary per template-distance rule (``scene``, ``paper``) -> ``out`` (JSON).
 
-    ds = BopDataset(datasets_root(a.dataset_root), a.dataset, a.split)
-    rules = ["scene", "paper"] if a.rule == "both" else [a.rule]
+    One rule: its summary; several: ``{"default": "scene", rule: summary, ...}``.
+    """
     result = {}
     for rule in rules:
-        rows, settings = measure_consistency(ds, replace(OnboardingConfig(), template_distance=rule),
-                                             a.max_instances, progress=not a.quiet)
-        result[rule] = summarise(rows, settings)
-        s = result[rule]
-        print(f"{rule:5s}: {s['n_instances']} instances  IoU median {s['iou']['median']:.3f} "
-              f"(p10 {s['iou']['p10']:.3f})  scale median {s['scale_ratio']['median']:.3f} "
-              f"(p10 {s['scale_ratio']['p10']:.3f}, p90 {s['scale_ratio']['p90']:.3f})  "
-              f"centre offset median {s['centre_offset_px']['median']:.1f} px")
-    out = result[rules[0]] if len(rules) == 1 else {"default": "scene", **result}
-    write_json(Path(a.out), out)
-    print(f"wrote {a.out}")
-    return out
+        rows, settings = measure_consistency(dataset, replace(OnboardingConfig(), template_distance=rule),
+                                             max_instances, progress=progress)
+        result[rule] = s = summarise(rows, settings)
+        log(f"{rule:5s}: {s['n_instances']} instances  IoU median {s['iou']['median']:.3f} "
+            f"(p10 {s['iou']['p10']:.3f})  scale median {s['scale_ratio']['median']:.3f} "
+            f"(p10 {s['scale_ratio']['p10']:.3f}, p90 {s['scale_ratio']['p90']:.3f})  "
+            f"centre offset median {s['centre_offset_px']['median']:.1f} px")
+    summary = result[rules[0]] if len(rules) == 1 else {"default": "scene", **result}
+    write_json(Path(out), summary)
+    log(f"wrote {out}")
+    return summary

@@ -6,16 +6,19 @@ settings (template distance rule, crop scale reference, patch depth); ``before``
 geometry of the releases before they existed. The oracle backbone
 (:mod:`geo6dpose.features.oracle`) isolates geometry from appearance.
 
-    python -m geo6dpose.experiments.fidelity --data lmo_rgb --backbone classical --out results/fidelity
+    python -m geo6dpose.diagnostics.fidelity --data lmo_rgb --backbone classical --out results/fidelity
 """
 from __future__ import annotations
 
 import argparse
-import time
 from dataclasses import replace
 from pathlib import Path
 
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, config_hash, to_dict
+from geo6dpose.datagen.sources import lmo_image_source, lmo_rgb_source, synthetic_source
+from geo6dpose.errors import ConfigError
+from geo6dpose.features.oracle import OracleDataset
+from geo6dpose.pipeline import DatasetRun, run_dataset
 
 #: name -> (template_distance, crop_reference, patch_depth)
 VARIANTS = {
@@ -30,63 +33,31 @@ DATA = ("real3", "lmo_rgb", "synth")
 
 
 def dataset_for(data: str, results: Path):
-    """(BopDataset, targets or None, label) of a named data set (built on first use)."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.paths import shared_data_root
-
-    if data == "real3":
-        ds = BopDataset(shared_data_root() / "bop", "lmo")
-        return ds, [t for t in ds.targets() if (t.scene_id, t.im_id) == (2, 3)], "LM-O image 3 (real RGB-D)"
-    if data == "lmo_rgb":
-        from geo6dpose.lmo_rgb import LABEL, build_lmo_rgb
-
-        root = build_lmo_rgb(shared_data_root(), results / "lmo_rgb", progress=False).parent
-        return BopDataset(root, "lmo"), None, f"{LABEL} (100 images)"
-    if data == "synth":
-        from geo6dpose.experiments.grid import SYNTHETIC, SYNTHETIC_SCENES
-        from geo6dpose.synthetic import SceneConfig, generate_dataset
-
-        root = results / "synthetic"
-        if not (root / SYNTHETIC / "test").is_dir():
-            generate_dataset(root, SYNTHETIC, cfg=SceneConfig(**SYNTHETIC_SCENES))
-        return BopDataset(root, SYNTHETIC), None, "synthetic procedural scenes (the tiny grid's)"
-    raise ValueError(f"unknown data {data!r}; one of {DATA}")
+    """(BopDataset, targets or None, label) of a named data set (:mod:`geo6dpose.datagen.sources`)."""
+    if data not in DATA:
+        raise ConfigError(f"unknown data {data!r}; one of {DATA}")
+    src = {"real3": lmo_image_source, "lmo_rgb": lambda r: lmo_rgb_source(r, selection=None),
+           "synth": synthetic_source}[data](results)
+    if src is None:
+        raise ConfigError(f"{data}: ../shared/data is absent here")
+    ds = src.dataset()
+    return ds, (ds.targets(src.targets_path) if src.targets_path else None), src.label
 
 
 def gt_mask_run(dataset, targets, onboarding: OnboardingConfig, inference: InferenceConfig, out_dir: Path,
                 backbone=None, log=print) -> dict:
-    """Onboard, estimate with GT masks, evaluate. ``backbone``: a loaded backbone (the oracle)
+    """Onboard, estimate with GT masks, evaluate (:func:`geo6dpose.pipeline.run_dataset`).
+    ``targets``: those to run (None: the dataset's). ``backbone``: a loaded backbone (the oracle)
     instead of the one ``onboarding.backbone`` names. Returns scores, fallbacks and times."""
-    from geo6dpose.bop import protocols
-    from geo6dpose.bop.results import result_filename
-    from geo6dpose.bop.scoring import run_evaluation
-    from geo6dpose.features.oracle import OracleDataset
-    from geo6dpose.inference.runner import estimate_dataset, load_estimator
-    from geo6dpose.io import write_json
-    from geo6dpose.onboarding.onboard import onboard_dataset
-    from geo6dpose.paths import templates_cache
-
-    real = dataset
     view = OracleDataset(dataset) if onboarding.backbone.name == "oracle" else dataset
-    targets = real.targets() if targets is None else targets
-    priors = protocols.build_priors(real, "gt", targets=targets)
-    obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps})
-    t0 = time.perf_counter()
-    dirs = onboard_dataset(view, obj_ids, onboarding, templates_cache(), backbone=backbone, progress=False, log=log)
-    t_onb = time.perf_counter() - t0
-    est = load_estimator(view, next(iter(dirs.values())).parent, inference, obj_ids, backbone=backbone)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    csv = out_dir / result_filename("geo6d", real.name, "test")
-    tpath = out_dir / "targets.json"
-    write_json(tpath, [vars(t) for t in targets])
-    info = estimate_dataset(view, est, priors, csv, progress=False, log=None)
-    scores = run_evaluation(real.path.parent, real.name, "test", csv,
-                            targets_path=tpath, out_dir=out_dir, progress=False)
-    n_inst = sum(len(v) for v in priors.values())
-    return {"scores": scores, "n_images": info["n_images"], "n_instances": n_inst, "n_targets": len(targets),
-            "fallbacks": info["fallbacks"], "n_fallbacks": info["n_fallbacks"],
-            "time_per_image_s": info["mean_time_per_image_s"], "onboarding_s": t_onb,
-            "surface_to_centre_mm": {o: est.databases[o].meta.get("surface_to_centre_mm") for o in obj_ids}}
+    images = None if targets is None else tuple(sorted({(t.scene_id, t.im_id) for t in targets}))
+    run = DatasetRun("gt", onboarding, inference, images=images)
+    res = run_dataset(dataset, run, out_dir, view=view, backbone=backbone, log=log)
+    info, est = res.info, res.estimator
+    return {"scores": res.scores, "n_images": info["n_images"], "n_instances": info["n_estimates"],
+            "n_targets": len(res.targets), "fallbacks": info["fallbacks"], "n_fallbacks": info["n_fallbacks"],
+            "time_per_image_s": info["mean_time_per_image_s"], "onboarding_s": res.stage_s["onboard"],
+            "surface_to_centre_mm": {o: est.databases[o].meta.get("surface_to_centre_mm") for o in res.obj_ids}}
 
 
 def run_variants(data: str, backbone: str, results: Path, variants=None, log=print) -> dict:
@@ -119,7 +90,7 @@ def run_variants(data: str, backbone: str, results: Path, variants=None, log=pri
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m geo6dpose.experiments.fidelity", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m geo6dpose.diagnostics.fidelity", description=__doc__.splitlines()[0])
     p.add_argument("--data", default="lmo_rgb", choices=DATA)
     p.add_argument("--backbone", default="classical", help="classical | oracle | a DINO name (weights needed)")
     p.add_argument("--variants", default=None, help="comma-separated names (default: all of VARIANTS)")

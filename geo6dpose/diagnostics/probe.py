@@ -14,11 +14,12 @@ protocol, objects, templates and inference settings).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from geo6dpose import pipeline
+from geo6dpose.experiments.specs import dataset_run
 from geo6dpose.inference import crop as cropping
 from geo6dpose.inference.matching import match_layout, pack_flat, template_scores
 from geo6dpose.inference.wae import mask_support, select_hypothesis
@@ -164,19 +165,12 @@ def probe_run(spec, src, top_k: int | None = None, with_ransac: bool = True, pca
     ``with_ransac=False`` stops after the template scores (Table 5's ranking needs no more);
     ``pca_dims``: also each instance's ``scores_by_dim`` (:func:`scores_at_dims`).
     """
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.experiments import grid
-    from geo6dpose.inference.runner import load_estimator
-    from geo6dpose.onboarding.onboard import onboard_dataset
-    from geo6dpose.paths import templates_cache
-
-    ds = BopDataset(src.root, src.name, "test")
-    targets = grid.run_targets(spec, ds, src)
-    priors = grid.run_priors(spec, ds, src, targets)
-    obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps} & set(ds.obj_ids))
-    tdirs = onboard_dataset(ds, obj_ids, spec.onboarding, templates_cache(), progress=False,
-                            log=log or (lambda *a: None))
-    est = load_estimator(ds, Path(next(iter(tdirs.values()))).parent, spec.inference, obj_ids)
+    ds = src.dataset()
+    run = dataset_run(spec, src)
+    priors = pipeline.build_priors(ds, run, pipeline.select_targets(ds, run))
+    obj_ids = pipeline.prior_objects(priors, ds)
+    tdirs = pipeline.onboard(ds, obj_ids, spec.onboarding, device=spec.inference.device, log=log or (lambda *a: None))
+    est = pipeline.make_estimator(ds, tdirs, spec.inference, obj_ids)
     out = []
     for (scene_id, im_id), ps in sorted(priors.items()):
         rgb, depth, K = ds.rgb(scene_id, im_id), ds.depth(scene_id, im_id), ds.camera(scene_id, im_id).K

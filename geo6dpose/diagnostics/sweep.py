@@ -31,12 +31,26 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from geo6dpose import pipeline
+from geo6dpose.bop.dataset import BopDataset, models_dir
+from geo6dpose.bop.protocols import build_priors
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, to_dict
-from geo6dpose.inference.estimator import fallback_kind
+from geo6dpose.datagen.lmo_rgb import LABEL as LMO_RGB_LABEL
+from geo6dpose.datagen.lmo_rgb import build_lmo_rgb
+from geo6dpose.datagen.sources import SYNTHETIC, synthetic_set
+from geo6dpose.datagen.synthetic import detections_filename
+from geo6dpose.demo import default_backbone
+from geo6dpose.errors import ConfigError
+from geo6dpose.inference.estimator import InstanceInput, fallback_kind
+from geo6dpose.inference.runner import load_estimator
+from geo6dpose.io import atomic_write, write_json
+from geo6dpose.onboarding.onboard import onboard_dataset
+from geo6dpose.paths import REPO, cache_dir, detections_path, shared_data_root, templates_cache
+from geo6dpose.paths import datasets_root as default_datasets_root  # the argument `datasets_root` shadows it
+from geo6dpose.provenance import provenance
 
 PROTOCOLS = ("gt", "cnos-tgt", "cnos-conf")
 SUMMARY_JSON, SUMMARY_MD = "sweep.json", "sweep.md"
-REPO = Path(__file__).resolve().parents[2]
 
 
 @dataclass(frozen=True)
@@ -108,8 +122,6 @@ def bop_dataset_names(root: Path) -> list[str]:
     """Folders of ``root`` that look like BOP datasets (a models folder with ``models_info.json``,
     as :func:`geo6dpose.bop.dataset.models_dir` resolves it -- T-LESS ships ``models_cad`` -- and a
     test split)."""
-    from geo6dpose.bop.dataset import models_dir
-
     if not Path(root).is_dir():
         return []
     return sorted(p.name for p in Path(root).iterdir()
@@ -118,14 +130,10 @@ def bop_dataset_names(root: Path) -> list[str]:
 
 def synthetic_roots() -> list[Path]:
     """Where synthetic BOP sets are rendered: the grid's, the cache's and the demo's."""
-    from geo6dpose.paths import cache_dir
-
     return [REPO / "results" / "synthetic", cache_dir() / "synthetic", REPO / "demo_out" / "synthetic"]
 
 
 def _synthetic_detections(root: Path, name: str) -> Path | None:
-    from geo6dpose.synthetic import detections_filename
-
     p = root / name / "detections" / detections_filename(name)
     return p if p.is_file() else None
 
@@ -133,10 +141,6 @@ def _synthetic_detections(root: Path, name: str) -> Path | None:
 def discover_sources(datasets_root: Path | None = None, synth_roots: list[Path] | None = None,
                      include_shared: bool = True, generate_synthetic: bool = True, log=print) -> list[SweepSource]:
     """Every dataset of the sweep (see the module docstring); each real dataset folder once."""
-    from geo6dpose.paths import datasets_root as default_root
-    from geo6dpose.paths import detections_path
-    from geo6dpose.paths import shared_data_root
-
     out: list[SweepSource] = []
     seen: set[Path] = set()
 
@@ -154,26 +158,20 @@ def discover_sources(datasets_root: Path | None = None, synth_roots: list[Path] 
                             "CNOS-FastSAM detections" if det.is_file() else
                             f"no CNOS detections for {name} here (make data DATASETS={name} fetches them)"))
         if (shared_data_root() / "lmo_rgb" / "rgb").is_dir():  # the 100 real LM-O RGB images
-            from geo6dpose.lmo_rgb import LABEL, build_lmo_rgb
-
             root = build_lmo_rgb(shared_data_root(), REPO / "results" / "lmo_rgb", progress=False).parent
-            add(SweepSource("lmo", root, f"{LABEL} ({root / 'lmo'})", None,
+            add(SweepSource("lmo", root, f"{LMO_RGB_LABEL} ({root / 'lmo'})", None,
                             "no CNOS detections for real RGB with rendered depth"))
     roots = synthetic_roots() if synth_roots is None else list(synth_roots)
     found = [(r, n) for r in roots for n in bop_dataset_names(r)]
     if not found and generate_synthetic and roots:
-        from geo6dpose.experiments.grid import SYNTHETIC, SYNTHETIC_SCENES
-        from geo6dpose.synthetic import SceneConfig, generate_dataset
-
         log(f"no synthetic scenes found: rendering the grid's set into {roots[0] / SYNTHETIC}")
-        generate_dataset(roots[0], SYNTHETIC, cfg=SceneConfig(**SYNTHETIC_SCENES))
-        found = [(roots[0], SYNTHETIC)]
+        found = [(synthetic_set(roots[0]), SYNTHETIC)]
     for r, n in found:
         det = _synthetic_detections(r, n)
         add(SweepSource(n, r, f"synthetic {n} ({r / n})", det,
                         "simulated CNOS-format detections (noisy GT masks + false positives)" if det else
                         "no detection file"))
-    droot = Path(datasets_root) if datasets_root is not None else default_root()
+    droot = Path(datasets_root) if datasets_root is not None else default_datasets_root()
     for name in bop_dataset_names(droot):
         det = detections_path(droot, name)
         add(SweepSource(name, droot, f"{name} under the datasets root ({droot / name})",
@@ -196,8 +194,6 @@ def images_with_pixels(ds) -> tuple[list, int]:
 
 def _priors_by_image(ds, protocol: str, src: SweepSource, targets: list, run: ProtocolRun) -> dict:
     """Priors of all images at once; if that fails, image by image so one bad image costs only itself."""
-    from geo6dpose.bop.protocols import build_priors
-
     det = None if protocol == "gt" else src.detections
     try:
         return build_priors(ds, protocol, detections_path=det, targets=targets)
@@ -214,8 +210,6 @@ def _priors_by_image(ds, protocol: str, src: SweepSource, targets: list, run: Pr
 
 
 def _estimate_image(ds, est, key, priors, run: ProtocolRun) -> None:
-    from geo6dpose.inference.estimator import InstanceInput
-
     scene_id, im_id = key
     try:
         inst = [InstanceInput(p.obj_id, p.mask, float(p.score)) for p in priors]
@@ -240,10 +234,6 @@ def sweep_source(src: SweepSource, protocols, onboarding: OnboardingConfig, infe
                  templates: Path, max_images: int | None = None, progress: bool = True,
                  log=print) -> tuple[list[ProtocolRun], dict]:
     """All protocols of one dataset. Returns the runs and the dataset's own record (images, skips)."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.inference.runner import load_estimator
-    from geo6dpose.onboarding.onboard import onboard_dataset
-
     info = {"dataset": src.name, "label": src.label, "detections": str(src.detections) if src.detections else None,
             "detections_label": src.detections_label}
     runs = [ProtocolRun(src.name, p) for p in protocols]
@@ -271,7 +261,7 @@ def sweep_source(src: SweepSource, protocols, onboarding: OnboardingConfig, infe
         if run.skipped:
             continue
         priors = _priors_by_image(ds, run.protocol, src, targets, run)
-        obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps})
+        obj_ids = pipeline.prior_objects(priors, ds)
         try:
             key = tuple(obj_ids)
             if key not in estimators:
@@ -298,8 +288,6 @@ def sweep_source(src: SweepSource, protocols, onboarding: OnboardingConfig, infe
 
 def backbone_config(name: str | None) -> BackboneConfig:
     """``classical`` (default, weight-free), ``auto`` (DINOv2-B when its weights exist) or a backbone name."""
-    from geo6dpose.demo import default_backbone
-
     if name in (None, "classical"):
         return BackboneConfig(name="classical", layer=1)
     if name == "auto":
@@ -320,10 +308,6 @@ def run_sweep(out: str | Path, datasets_root: str | Path | None = None, *, backb
             ``onboarding`` brings its own backbone).
         templates: template cache (default the shared ``.cache/templates``).
     """
-    from geo6dpose.errors import ConfigError
-    from geo6dpose.paths import templates_cache
-    from geo6dpose.provenance import provenance
-
     unknown = [p for p in protocols if p not in PROTOCOLS]
     if unknown or not protocols:
         raise ConfigError(f"sweep: unknown protocol(s) {unknown or list(protocols)}; choose from {list(PROTOCOLS)}")
@@ -397,19 +381,7 @@ def summary_markdown(s: dict) -> str:
 
 
 def write_summary(out: str | Path, summary: dict) -> None:
-    from geo6dpose.io import atomic_write, write_json
-
     out = Path(out)
     write_json(out / SUMMARY_JSON, summary)
     with atomic_write(out / SUMMARY_MD, "w") as f:
         f.write(summary_markdown(summary))
-
-
-def sweep_command(a) -> int:
-    """``geo6dpose sweep``: exit status 0 when no error was recorded, 1 otherwise."""
-    protocols = tuple(p.strip() for p in a.protocols.split(",") if p.strip())
-    onboarding = replace(OnboardingConfig(), backbone=backbone_config(a.backbone), alpha_deg=a.alpha,
-                         delta_deg=a.delta)
-    s = run_sweep(a.out, a.datasets_root, protocols=protocols, max_images=a.max_images, onboarding=onboarding,
-                  inference=InferenceConfig(device=a.device))
-    return 1 if s["totals"]["errors"] else 0

@@ -1,411 +1,35 @@
-"""The experiment grid behind the paper's tables: named config sets and a cached runner.
+"""The experiment grid behind the paper's tables: what to run, a plan, an executor, the tables.
 
-Each table is a list of :class:`RunSpec` (backbone, layer, PCA, alpha/delta, k, selector,
-protocol) over the datasets the chosen subset provides. A run's outputs live in
-``results/runs/<key>/`` (key = hash of everything that determines the result) and are never
-recomputed: result CSV + side file, ``scores_bop19.json``, ``run.json`` (resolved config,
-versions, hardware, timings). A run that cannot be done here is recorded with the reason
-("not run: DINOv2-B weights absent") instead of a number.
-
-Subsets (``GEO6D_SUBSET``):
-
-* ``tiny`` -- what CI has: the real LM-O image 3 (real RGB-D; GT masks: no CNOS detections exist
-  for it here), a fixed selection of LM-O *real RGB, rendered depth* images
-  (:data:`TINY_LMO_RGB_SELECTION`, :mod:`geo6dpose.lmo_rgb`; the ablations run on it), and a
-  synthetic BOP scene set of the project's procedural objects with simulated CNOS-format
-  detections (GT masks with noise and false positives, labelled as simulated).
-* ``full`` -- the BOP datasets under ``$GEO6D_DATASETS`` with the official CNOS detections
-  (``make data``).
-
-Without DINO weights, rows whose varied factor is not the backbone also run with the
-weight-free classical backbone, labelled as such, so the trend of each ablation is visible.
-:mod:`geo6dpose.experiments.tables` renders the records (rows, captions, Markdown, LaTeX).
+One direction, one way: :mod:`~geo6dpose.experiments.specs` says what each table runs
+(:class:`RunSpec`), :mod:`geo6dpose.datagen.sources` where the data comes from,
+:func:`~geo6dpose.experiments.tasks.plan_grid` turns both into a plan and
+:func:`~geo6dpose.experiments.tasks.build_tasks` into a graph of plain task functions (onboard,
+estimate, merge, evaluate: the stages of :mod:`geo6dpose.pipeline`), which an executor runs: the
+serial one (:func:`~geo6dpose.experiments.tasks.run_serially`: ``SERIAL=1``, the notebooks) or
+Ray (:func:`~geo6dpose.experiments.ray_grid.run_grid`: ``make tables``). The run cache
+(``results/runs/<key>/run.json``) is their common output; :mod:`~geo6dpose.report.tables`
+renders the records.
 """
 from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
-from geo6dpose.bop.dataset import models_dir
-from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig, config_hash, to_dict
+import torch
+
+from geo6dpose.datagen.sources import LMO_RGB, SYNTHETIC, DataSource, data_sources  # noqa: F401 - public names
 from geo6dpose.errors import ConfigError
-from geo6dpose.experiments import labels, paper
-from geo6dpose.io import read_json, write_json
-from geo6dpose.onboarding.views import num_views
-from geo6dpose.paths import templates_cache
-from geo6dpose.provenance import code_fingerprint, provenance
-
-REPO = Path(__file__).resolve().parents[2]
-CLASSICAL = "classical"
-SYNTHETIC = "synth"
-TINY_MAX_TEMPLATES = 1000  # CI budget: onboarding costs ~0.1-0.2 s per template per object on 2 cores
-TINY_ABLATION_OBJECTS = (9,)  # LM-O duck (visib 0.96): one onboarding per density fits CI
-SYNTHETIC_SCENES = {"n_scenes": 2, "images_per_scene": 2, "seed": 0}  # the tiny grid's synthetic set
-LMO_RGB = "lmo-rgb"  # the tiny grid's key of LM-O real RGB, rendered depth (geo6dpose.lmo_rgb)
-# Its fixed selection: every 5th of the 100 real images in id order, from the 2nd (image 3, with
-# real depth, is the "lmo" row of its own), 15 images: 112 BOP'19 targets, 14 of the duck (the
-# ablations' object). Sized for CI: each all-object run estimates 112 instances.
-TINY_LMO_RGB_SELECTION = {"start": 1, "step": 5, "count": 15}
-ICP_ROW = "Geo6DPose + ICP (ours)"  # Table 1's row with the ICP refiner (no paper value)
-# Table 2's rows: the paper's three protocols plus CNOS-count (today's count-only filter, not in the paper)
-TABLE2_PROTOCOLS = ("cnos-conf", "cnos-tgt", "cnos-count", "gt")
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One cell group of a table: a config evaluated on one dataset."""
-
-    table: str
-    row: str
-    dataset: str
-    protocol: str
-    onboarding: OnboardingConfig
-    inference: InferenceConfig
-    paper_ar: float | None = None
-    paper_time: float | None = None
-    objects: tuple[int, ...] | None = None  # restrict to these objects (tiny ablations)
-
-    @property
-    def backbone(self) -> str:
-        return self.onboarding.backbone.name
-
-    def key(self, subset: str) -> str:
-        """The run-cache key: the config, the data and the code that computes the result."""
-        return config_hash({"dataset": self.dataset, "subset": subset, "protocol": self.protocol,
-                            "objects": self.objects, "code": code_fingerprint(),
-                            "onboarding": to_dict(self.onboarding), "inference": _inference_key(self.inference)})
-
-
-def _inference_key(inf: InferenceConfig) -> dict:
-    """The inference settings that determine a run's result: without a refiner its ``refine_*``
-    settings change nothing, so they stay out of the key (runs cached before they existed stay valid)."""
-    d = to_dict(inf)
-    return {k: v for k, v in d.items() if not k.startswith("refine")} if inf.refine == "none" else d
-
-
-@dataclass
-class RunRecord:
-    spec: RunSpec
-    status: str  # "done" | "not run: <reason>"
-    scores: dict = field(default_factory=dict)
-    time_per_image: float | None = None
-    n_images: int = 0
-    out_dir: Path | None = None
-    n_instances: int = 0  # BOP'19 targets scored (instances the AR averages over)
-
-    @property
-    def ar(self) -> float | None:
-        v = self.scores.get("bop19_average_recall")
-        return None if v is None else 100.0 * v
-
-
-def _cfg(backbone: str, layer: int = 9, pca: int | None = 256, alpha: float = 25, delta: float = 60,
-         k: int = 15, selector: str = "wae", dense_k: int | None = None,
-         final_norm: bool = False) -> tuple[OnboardingConfig, InferenceConfig]:
-    onb = OnboardingConfig(backbone=BackboneConfig(name=backbone, layer=layer, final_norm=final_norm),
-                           alpha_deg=float(alpha), delta_deg=float(delta), pca_dim=pca)
-    return onb, InferenceConfig(top_k=k, selector=selector, dense_prefilter_k=dense_k)
-
-
-def _row(backbone, pca, layer=None, alpha=None, delta=None, k=None, selector=None, dense=None,
-         final_norm=False) -> str:
-    short = {"dinov2_vits14": "DINOv2s", "dinov2_vitb14": "DINOv2b", "dinov3_vits16": "DINOv3s",
-             "dinov3_vitb16": "DINOv3b", CLASSICAL: "classical"}[backbone]
-    parts = [f"{short}-{pca if pca else 'noPCA'}"]
-    if layer is not None:
-        parts.append(f"L{layer}" + ("+norm (FoundPose: blocks[9]+norm)" if final_norm else ""))
-    if alpha is not None:
-        parts.append(f"a{alpha:g}d{delta:g}")
-    if dense is not None or k is not None:
-        parts.append(f"dense{dense}-k{k}" if dense else f"k{k}")
-    if selector is not None:
-        parts.append(selector)
-    return " ".join(parts)
-
-
-def table_specs(table: str, datasets: list[str], subset: str = "full") -> list[RunSpec]:
-    """The paper's configs of ``table`` ("1".."6") on ``datasets``.
-
-    Full subset: the paper's protocol (CNOS-tgt) on every dataset (ablations on LM-O). Tiny
-    subset: no CNOS detections exist for the real image, so tables 1 and 3-6 use GT masks, and
-    the ablations run on :data:`TINY_ABLATION_OBJECTS` only, to stay within the CI budget; Table 2
-    adds the synthetic set with simulated detections for the CNOS rows.
-    """
-    tiny = subset == "tiny"
-    main = "gt" if tiny else "cnos-tgt"
-    objs = TINY_ABLATION_OBJECTS if tiny else None
-    real = [d for d in datasets if d != SYNTHETIC]
-    # ablations: LM-O; in the tiny subset its real-RGB selection (more instances than image 3)
-    lmo_like = [d for d in real if d == LMO_RGB] or [d for d in real if d == "lmo"] or real[:1]
-    specs: list[RunSpec] = []
-
-    def add(row, d, proto, onb, inf, ar=None, t=None, objects=None):
-        specs.append(RunSpec(table, row, d, proto, onb, inf, ar, t, objects))
-
-    if table == "1":
-        onb, inf = _cfg("dinov2_vitb14")
-        for d in real:
-            i = paper.DATASETS.index(d) if d in paper.DATASETS else None
-            add("Geo6DPose DINOv2b-256 L9 a25d60 k15", d, main, onb, inf,
-                paper.TABLE1["Geo6DPose"]["ar"][i] if i is not None else None, paper_time_table1(d))
-            # not in the paper (its named next step): the same run with ICP after selection
-            add(ICP_ROW, d, main, onb, replace(inf, refine="icp"))
-    elif table == "2":
-        onb, inf = _cfg("dinov2_vitb14")
-        for proto in TABLE2_PROTOCOLS:
-            for d in datasets:
-                i = paper.DATASETS.index(d) if d in paper.DATASETS and proto in paper.TABLE2 else None
-                add(proto, d, proto, onb, inf, paper.TABLE2[proto][i] if i is not None else None)
-    elif table == "3":
-        seen = set()
-        for b, p, l, ar, t in paper.TABLE3_PCA + paper.TABLE3_LAYER:
-            if (b, p, l) in seen:
-                continue
-            seen.add((b, p, l))
-            onb, inf = _cfg(b, layer=l, pca=p, alpha=20, delta=60)
-            for d in lmo_like:
-                add(_row(b, p, layer=l), d, main, onb, inf, ar, t, objs)
-        # the other read-out of "layer 9": FoundPose's blocks[9] (0-based) + final LayerNorm, i.e.
-        # layer=10, final_norm=True here (no paper value: the paper does not say which it used)
-        for b, p, l, _, _ in paper.TABLE3_LAYER:
-            if l == 9 and b.startswith("dinov2"):
-                onb, inf = _cfg(b, layer=10, pca=p, alpha=20, delta=60, final_norm=True)
-                for d in lmo_like:
-                    add(_row(b, p, layer=10, final_norm=True), d, main, onb, inf, None, None, objs)
-    elif table == "4":
-        for b, p, a, dl, n, ar, t in paper.TABLE4:
-            onb, inf = _cfg(b, pca=p, alpha=a, delta=dl)
-            for d in lmo_like:
-                add(_row(b, p, alpha=a, delta=dl), d, main, onb, inf, ar, t, objs)
-    elif table == "5":
-        for b, p, n, dk, k, ar, t in paper.TABLE5:
-            a, dl = {270: (30, 60), 396: (25, 60), 360: (30, 45)}[n]
-            onb, inf = _cfg(b, pca=p, alpha=a, delta=dl, k=k, dense_k=dk)
-            for d in lmo_like:
-                add(_row(b, p, alpha=a, delta=dl, k=k, dense=dk), d, main, onb, inf, ar, t, objs)
-    elif table == "6":
-        for b, p, n, k, sel, ar, t in paper.TABLE6:
-            onb, inf = _cfg(b, pca=p, k=k, selector=sel)
-            for d in lmo_like:
-                add(_row(b, p, k=k, selector=sel), d, main, onb, inf, ar, t, objs)
-    else:
-        raise ConfigError(f"unknown table {table!r}; tables are 1-6")
-    return specs
-
-
-def paper_time_table1(dataset: str) -> float | None:
-    """The paper's time per image of its Table 1 configuration on ``dataset``, where it gives one.
-
-    Table 1's "Time" (0.92 s) is averaged over the 7 datasets; the only per-dataset time of that
-    configuration is LM-O's: Table 6's WAE row (DINOv2-B, PCA 256, 396 templates, top-15: the
-    same 55.2 AR as Table 1's LM-O entry, 0.95 s, CNOS time excluded).
-    """
-    if dataset != "lmo":
-        return None
-    (t,) = [t for b, p, n, k, sel, ar, t in paper.TABLE6
-            if (b, p, n, k, sel) == ("dinov2_vitb14", 256, 396, 15, "wae") and ar == paper.TABLE1["Geo6DPose"]["ar"][0]]
-    return t
-
-
-def with_refiner(spec: RunSpec, refine: str = "icp") -> RunSpec:
-    """The same run with a refiner after pose selection (row suffixed `` + ICP``; no paper value)."""
-    return replace(spec, row=f"{spec.row} + {refine.upper()}", inference=replace(spec.inference, refine=refine),
-                   paper_ar=None, paper_time=None)
-
-
-def with_weight_free_standins(specs: list[RunSpec], weights_available) -> list[RunSpec]:
-    """Add a classical-backbone copy of each DINO row whose weights are absent (not for Table 3,
-    whose varied factor is the backbone itself)."""
-    out = list(specs)
-    for s in specs:
-        if s.table != "3" and s.backbone != CLASSICAL and not weights_available(s.backbone):
-            onb = replace(s.onboarding, backbone=BackboneConfig(name=CLASSICAL, layer=1))
-            out.append(replace(s, row=labels.standin_row(s.row, s.backbone), onboarding=onb, paper_ar=None,
-                               paper_time=None))
-    return out
-
-
-# ---- data sources ----------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class DataSource:
-    """Where a dataset of the grid comes from and which images/protocols it supports."""
-
-    name: str
-    root: Path
-    label: str
-    targets_path: Path | None
-    detections_path: Path | None
-    detections_label: str
-
-
-def data_sources(subset: str, results: Path) -> dict[str, DataSource]:
-    """The datasets of ``subset`` that are present (tiny: LM-O image 3, the LM-O real-RGB
-    selection, synthetic)."""
-    from geo6dpose.paths import shared_data_root
-
-    out = {}
-    if subset == "tiny":
-        lmo = shared_data_root() / "bop"
-        if (lmo / "lmo").is_dir():
-            tpath = results / "tiny_lmo_targets.json"
-            if not tpath.is_file():
-                tg = read_json(lmo / "lmo" / "test_targets_bop19.json")
-                write_json(tpath, [t for t in tg if (t["scene_id"], t["im_id"]) == (2, 3)])
-            out["lmo"] = DataSource("lmo", lmo, "LM-O test image 2/3 (real RGB-D, tiny subset)", tpath, None,
-                                    "no CNOS detections for the tiny subset")
-        if (shared_data_root() / "lmo_rgb" / "rgb").is_dir():
-            out[LMO_RGB] = lmo_rgb_source(results)
-        synth_root = results / "synthetic"
-        from geo6dpose.synthetic import SceneConfig, detections_filename, generate_dataset
-
-        if not (synth_root / SYNTHETIC / "test").is_dir():
-            generate_dataset(synth_root, SYNTHETIC, cfg=SceneConfig(**SYNTHETIC_SCENES))
-        det = synth_root / SYNTHETIC / "detections" / detections_filename(SYNTHETIC)
-        out[SYNTHETIC] = DataSource(SYNTHETIC, synth_root, "synthetic procedural scenes (rendered here)", None, det,
-                                    "simulated CNOS-format detections (noisy GT masks + false positives)")
-    elif subset == "full":
-        from geo6dpose.paths import datasets_root, detections_path
-
-        root = datasets_root()
-        for d in paper.DATASETS:
-            if models_dir(root / d, d).is_dir():  # T-LESS ships models_cad/, no models/
-                det = detections_path(root, d)
-                out[d] = DataSource(d, root, f"{paper.DATASET_TITLES[d]} BOP'19 test", None,
-                                    det if Path(det).is_file() else None, "CNOS-FastSAM default detections")
-    else:
-        raise ConfigError(f"GEO6D_SUBSET must be tiny or full, got {subset!r}")
-    return out
-
-
-def lmo_rgb_source(results: Path) -> DataSource:
-    """The tiny grid's LM-O *real RGB, rendered depth* selection (built on first use)."""
-    from geo6dpose.lmo_rgb import LABEL, available_images, build_lmo_rgb
-    from geo6dpose.paths import shared_data_root
-
-    sel = TINY_LMO_RGB_SELECTION
-    ids = available_images(shared_data_root())[sel["start"]::sel["step"]][: sel["count"]]
-    root = build_lmo_rgb(shared_data_root(), results / "lmo_rgb", progress=False).parent
-    tpath = results / "tiny_lmo_rgb_targets.json"
-    tg = [t for t in read_json(root / "lmo" / "test_targets_bop19.json") if t["im_id"] in set(ids)]
-    if not tpath.is_file() or read_json(tpath) != tg:
-        write_json(tpath, tg)
-    return DataSource("lmo", root, f"{LABEL}: {len(ids)} images, tiny selection (not LM-O's RGB-D)", tpath, None,
-                      "no CNOS detections for real RGB with rendered depth")
-
-
-def weights_available(backbone: str) -> bool:
-    if backbone == CLASSICAL:
-        return True
-    from geo6dpose.features.backbones import default_weights_path
-
-    return Path(default_weights_path(backbone)).exists()
-
-
-# ---- running ---------------------------------------------------------------------------------
-
-def cached_record(spec: RunSpec, out: Path) -> RunRecord | None:
-    """The record of a finished run from its ``run.json`` (the cache's source of truth), else None."""
-    if not (out / "run.json").is_file():
-        return None
-    r = read_json(out / "run.json")
-    return RunRecord(spec, r["status"], r.get("scores", {}), r.get("time_per_image"), r.get("n_images", 0), out,
-                     r.get("targets", 0))
-
-
-def skip_reason(spec: RunSpec, src: DataSource, subset: str) -> str | None:
-    """Why ``spec`` cannot run here (``"not run: ..."``), or None when it can."""
-    n_views = num_views(spec.onboarding.alpha_deg, spec.onboarding.delta_deg)
-    if subset == "tiny" and n_views > TINY_MAX_TEMPLATES:
-        return (f"not run: N_V = {n_views} templates per object exceeds the tiny subset's CI budget "
-                f"(GEO6D_SUBSET=full runs it)")
-    if not weights_available(spec.backbone):
-        return f"not run: {spec.backbone} weights absent (make weights BACKBONE={spec.backbone})"
-    if spec.protocol.startswith("cnos") and src.detections_path is None:
-        return f"not run: {src.detections_label}"
-    if spec.protocol == "gt" and not split_has_gt(src):
-        return f"not run: the {src.name} test split has no public GT (BOP keeps it), so no GT masks"
-    return None
-
-
-def split_has_gt(src: DataSource) -> bool:
-    """Does the source's test split ship GT (HB and ITODD test do not: only the BOP server scores them)?"""
-    from geo6dpose.bop.dataset import BopDataset
-
-    return BopDataset(src.root, src.name, "test").has_gt
-
-
-NO_GT_SCORE = "no public GT: the CSV is scored by the BOP server"
-
-
-def fmt_number(v, digits=1) -> str:
-    """A table cell or log value: ``"-"`` for a missing number."""
-    return "-" if v is None else f"{v:.{digits}f}"
-
-
-def run_targets(spec: RunSpec, ds, src: DataSource) -> list:
-    """The BOP'19 targets a run evaluates (restricted to ``spec.objects``)."""
-    return [t for t in ds.targets(src.targets_path) if spec.objects is None or t.obj_id in spec.objects]
-
-
-def run_priors(spec: RunSpec, ds, src: DataSource, targets: list) -> dict:
-    """``{(scene_id, im_id): [prior]}`` of ``targets``' images under the run's protocol."""
-    from geo6dpose.bop import protocols
-
-    priors = protocols.build_priors(ds, spec.protocol, detections_path=src.detections_path, targets=targets)
-    if spec.objects is not None:
-        priors = {k: [p for p in v if p.obj_id in spec.objects] for k, v in priors.items()}
-    return priors
-
-
-def finish_run(spec: RunSpec, src: DataSource, out: Path, scores: dict, info: dict, n_targets: int,
-               wall_s: float, **extra) -> RunRecord:
-    """Write ``run.json`` (last, so its presence means the run is complete) and return the record."""
-    rec = RunRecord(spec, "done", scores, info["mean_time_per_image_s"], info["n_images"], out, n_targets)
-    write_json(out / "run.json", {
-        "status": "done", "scores": scores, "time_per_image": rec.time_per_image, "n_images": rec.n_images,
-        "table": spec.table, "row": spec.row, "dataset": spec.dataset, "data": src.label, "protocol": spec.protocol,
-        "objects": spec.objects, "targets": n_targets,
-        "onboarding": to_dict(spec.onboarding), "inference": to_dict(spec.inference),
-        "backbone_weights": info["backbone_weights"], "wall_s": wall_s, **extra, **provenance()})
-    return rec
-
-
-def run(spec: RunSpec, src: DataSource, subset: str, results: Path, log=print) -> RunRecord:
-    """Run one spec (or load its cached outputs)."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.bop.results import result_filename
-    from geo6dpose.bop.scoring import run_evaluation
-    from geo6dpose.inference.runner import estimate_dataset, load_estimator
-    from geo6dpose.onboarding.onboard import onboard_dataset
-
-    key = spec.key(subset)
-    out = results / "runs" / key
-    if (rec := cached_record(spec, out)) is not None:
-        return rec
-    if (reason := skip_reason(spec, src, subset)) is not None:
-        return RunRecord(spec, reason)
-    t0 = time.perf_counter()
-    ds = BopDataset(src.root, src.name, "test")
-    targets = run_targets(spec, ds, src)
-    targets_path = out / "targets.json"
-    write_json(targets_path, [vars(t) for t in targets])
-    priors = run_priors(spec, ds, src, targets)
-    obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps} & set(ds.obj_ids))
-    tdirs = onboard_dataset(ds, obj_ids, spec.onboarding, templates_cache(), progress=False, log=log)
-    est = load_estimator(ds, next(iter(tdirs.values())).parent, spec.inference, obj_ids)
-    csv = out / result_filename("geo6d" + key, src.name, "test")
-    info = estimate_dataset(ds, est, priors, csv, progress=False, log=None,
-                            extra_info={"protocol": spec.protocol, "data": src.label})
-    scores = {}  # HB / ITODD test: no public GT, the CSV is what the BOP server scores
-    if ds.has_gt:
-        scores = run_evaluation(src.root, src.name, "test", csv, targets_path=targets_path, out_dir=out,
-                                progress=False)
-    rec = finish_run(spec, src, out, scores, info, len(targets), time.perf_counter() - t0)
-    log(f"  [{spec.table}] {spec.row} on {src.name}: AR {fmt_number(rec.ar) if ds.has_gt else NO_GT_SCORE}  {rec.time_per_image:.3f} s/img")
-    return rec
+from geo6dpose.report import paper, tables
+from geo6dpose.experiments import ray_grid, specs, tasks
+from geo6dpose.experiments.specs import (  # noqa: F401 - the grid's public names, used by the book
+    CLASSICAL, ICP_ROW, NO_GT_SCORE, TABLE2_PROTOCOLS, TEST_SCALE_ENV, TINY_ABLATION_OBJECTS, RunRecord, RunSpec,
+    _cfg, at_test_scale, cached_record, dataset_run, fmt_number, skip_reason, table_specs, weights_available,
+    with_refiner, with_weight_free_standins)
+from geo6dpose.paths import REPO
+
+EXECUTORS = ("serial", "ray")
 
 
 def grid_specs(table: str, subset: str, results: Path, datasets: list[str] | None = None
@@ -416,46 +40,99 @@ def grid_specs(table: str, subset: str, results: Path, datasets: list[str] | Non
     """
     srcs = data_sources(subset, results)
     names = list(srcs) if datasets is None else datasets
-    return at_test_scale(with_weight_free_standins(table_specs(table, names, subset), weights_available)), srcs
+    return at_test_scale(with_weight_free_standins(table_specs(table, names, subset), specs.weights_available)), srcs
 
 
-TEST_SCALE_ENV = "GEO6D_TEST_SCALE"  # test only (tests/test_rehearsal.py): "alpha_deg=A,delta_deg=D,image_size=S"
-_TEST_SCALE_FIELDS = ("alpha_deg", "delta_deg", "image_size")
+def grid_groups(table_ids: list[str], subset: str, results: Path, all_datasets: bool = False, device: str = "cpu"
+                ) -> tuple[dict[str, list[tuple]], dict[str, str]]:
+    """``{table: [(spec, source or None)]}`` and the missing datasets.
+
+    ``all_datasets`` (the dry run of the full subset): plan every paper dataset, present or not.
+    ``device``: where the backbone tasks run (part of each run's key: GPU results are cached apart).
+    """
+    groups, missing = {}, {}
+    for t in table_ids:
+        names = list(paper.DATASETS) if all_datasets and subset == "full" else None
+        specs, srcs = grid_specs(t, subset, results, names)
+        if device != "cpu":
+            specs = [replace(s, inference=replace(s.inference, device=device)) for s in specs]
+        groups[t] = [(s, srcs.get(s.dataset)) for s in specs]
+        missing.update({d: f"{d} absent" for d in names or () if d not in srcs})
+    return groups, missing
 
 
-def at_test_scale(specs: list[RunSpec]) -> list[RunSpec]:
-    """``specs`` unchanged, or, when the test-only ``$GEO6D_TEST_SCALE`` is set (the rehearsal of
-    the user's path on test-scale data), with every run's template spacing (``alpha_deg``,
-    ``delta_deg``) and optionally the network input side (``image_size``, a multiple of 14, with
-    the template object size ``object_px`` scaled alike) replaced, so a random-weight ViT-B runs
-    every row on 2 CPU cores: a handful of templates of S x S px instead of hundreds of 420 px.
-    Such rows are labelled ``[test scale: ...]``, lose their paper values (not comparable) and get
-    their own cache keys."""
-    raw = os.environ.get(TEST_SCALE_ENV)
-    if not raw:
-        return specs
-    try:
-        kv = {k.strip(): float(v) for k, v in (item.split("=") for item in raw.split(","))}
-    except ValueError:
-        raise ConfigError(f"{TEST_SCALE_ENV}={raw!r}: expected 'alpha_deg=A,delta_deg=D'") from None
-    if set(kv) - set(_TEST_SCALE_FIELDS):
-        raise ConfigError(f"{TEST_SCALE_ENV}: unknown field(s) {sorted(set(kv) - set(_TEST_SCALE_FIELDS))}; "
-                          f"allowed: {list(_TEST_SCALE_FIELDS)}")
-    size = kv.pop("image_size", None)
-    out = []
-    for s in specs:
-        onb = replace(s.onboarding, **kv)
-        label = f"N_V={num_views(onb.alpha_deg, onb.delta_deg)}"
-        if size is not None and onb.backbone.name != CLASSICAL:
-            scale = size / onb.backbone.image_size
-            onb = replace(onb, backbone=replace(onb.backbone, image_size=int(size)), object_px=onb.object_px * scale)
-            label += f", {int(size)} px"
-        out.append(replace(s, row=f"{s.row} [test scale: {label}]", onboarding=onb, paper_ar=None, paper_time=None))
-    return out
+def run(spec: RunSpec, src: DataSource, subset: str, results: Path, log=print) -> RunRecord:
+    """One spec through the serial executor (or its cached record)."""
+    plan = tasks.plan_grid({spec.table: [(spec, src)]}, subset, results)
+    (planned,) = plan.tables[spec.table]
+    if planned.record is not None:
+        return planned.record
+    (rec,) = tasks.run_serially(plan)[spec.table]
+    if rec.status == "done":
+        ar = fmt_number(rec.ar) if rec.scores else NO_GT_SCORE
+        log(f"  [{spec.table}] {spec.row} on {src.name}: AR {ar}  {fmt_number(rec.time_per_image, 3)} s/img")
+    return rec
 
 
 def run_table(table: str, subset: str | None = None, results: str | Path = "results", log=print) -> list[RunRecord]:
+    """Every run of ``table`` through the serial executor, in spec order (what the book calls)."""
     subset = subset or os.environ.get("GEO6D_SUBSET", "tiny")
     results = Path(results)
     specs, srcs = grid_specs(table, subset, results)
     return [run(s, srcs[s.dataset], subset, results, log) for s in specs]
+
+
+def make_tables(out: Path, table_ids: str = "all", subset: str = "tiny", executor: str = "ray",
+                ray_address: str | None = None, chunk_images: int = tasks.CHUNK_IMAGES, device: str = "cpu",
+                log=print) -> dict[str, list[RunRecord]]:
+    """``make tables``: the grid of ``table_ids`` (``"all"`` or ``"2,6"``) through ``executor``
+    (``ray``: a local instance, or the cluster at ``ray_address`` / ``$RAY_ADDRESS``; ``serial``:
+    this process), then ``out/tables/table{N}.{md,tex}``.
+
+    Locally every task uses this process's torch thread count, so both executors give the same
+    bytes; on a cluster each task uses the CPUs Ray gives it.
+    """
+    if executor not in EXECUTORS:
+        raise ConfigError(f"executor must be one of {EXECUTORS}, got {executor!r}")
+    if executor == "serial" and device != "cpu":
+        raise ConfigError("--device applies to the Ray path; --serial runs on the CPU")
+    if chunk_images < 1:
+        raise ConfigError(f"--chunk-images must be >= 1, got {chunk_images}")
+    out = Path(out)
+    ids = tables.table_ids(table_ids)
+    t0 = time.perf_counter()
+    failed = {}
+    if executor == "serial":  # what the book does: each table's runs through the serial executor
+        records = {}
+        for t in ids:
+            log(f"Table {t} ({subset} subset)")
+            records[t] = run_table(t, subset, out, log)
+        log(f"grid: {sum(len(r) for r in records.values())} runs, serial, {time.perf_counter() - t0:.1f} s")
+    else:
+        groups, _ = grid_groups(ids, subset, out, device=device)
+        local = not (ray_address or os.environ.get("RAY_ADDRESS"))
+        plan = tasks.plan_grid(groups, subset, out, chunk_images=chunk_images,
+                               threads=torch.get_num_threads() if local else None)
+        res = ray_grid.run_grid(plan, address=ray_address, log=log)
+        records, failed = res.records, res.failed
+        log(ray_grid.summary(res))
+    for t, recs in records.items():
+        tables.write_table(t, recs, out, subset)
+    log(f"tables written to {out / 'tables'}")
+    if failed:
+        first = next(iter(failed.items()))
+        raise ray_grid.GridError(f"{len(failed)} task(s) failed (first: {first[0]}: {first[1]}); logs in "
+                                 f"{out / 'runs'}/<run>/logs; rerun to resume")
+    return records
+
+
+def dry_run(out: Path, table_ids: str = "all", subset: str = "tiny", chunk_images: int = tasks.CHUNK_IMAGES,
+            bench_path: Path | None = None, device: str = "cpu", log=print) -> str:
+    """``make tables DRY_RUN=1``: print the plan (tasks, sizes, estimated times), compute nothing."""
+    out = Path(out)
+    groups, missing = grid_groups(tables.table_ids(table_ids), subset, out, all_datasets=True, device=device)
+    plan = tasks.plan_grid(groups, subset, out, chunk_images=chunk_images, missing=missing)
+    bench_path = Path(bench_path or REPO / "bench" / "results.json")
+    text = ray_grid.dry_run_text(plan, ray_grid.BenchTimes.load(bench_path) if bench_path.is_file() else None)
+    log(text)
+    return text

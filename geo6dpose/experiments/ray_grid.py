@@ -1,11 +1,12 @@
-"""``make tables`` on Ray: the task graph of :mod:`geo6dpose.experiments.tasks`, run in parallel.
+"""The grid's Ray executor: the task graph of :mod:`geo6dpose.experiments.tasks`, run in parallel.
 
 By default a local Ray instance is started (``num_cpus`` = the machine's cores, bound to
 127.0.0.1, no dashboard) and shut down at the end: nothing to set up, the same files as the
 serial path. With ``--ray-address`` or ``RAY_ADDRESS`` (e.g. ``auto`` on a cluster node, or
 ``HEAD_IP:6379``) the same graph goes to an existing cluster; every node must see the repository's
 ``results/``, the template cache and the datasets at the same paths (a shared file system, see
-``docs/cluster.md``).
+``docs/cluster.md``). A cluster with Ray's token authentication is joined with the token found
+where Ray reads it (:func:`start_ray`); a refusal is one line.
 
 Resources: tasks that run a backbone (onboarding, estimation) ask for one GPU when the run's
 device is CUDA and one CPU otherwise; merge and evaluation ask for one CPU. Each states its
@@ -18,15 +19,19 @@ the estimated time per table from ``bench/results.json``, and the rows that cann
 from __future__ import annotations
 
 import os
+import socket
+import sys
 import time
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from geo6dpose.bop.dataset import dataset_spec
+from geo6dpose.features.backbones import BACKBONES, CLASSICAL
 from geo6dpose.errors import ConfigError, Geo6DError
-from geo6dpose.experiments import grid, paper, tasks
-from geo6dpose.experiments import tables as table_render
-from geo6dpose.experiments.grid import RunRecord
+from geo6dpose.experiments import tasks
+from geo6dpose.experiments.specs import RunRecord
 from geo6dpose.io import read_json
 
 LOCAL_HOST = "127.0.0.1"
@@ -37,6 +42,13 @@ MAX_RETRIES = 2  # a worker that dies (OOM, pre-empted node) is retried; outputs
 LOCAL_SYSTEM_CONFIG = {"agent_register_timeout_ms": 120_000, "worker_register_timeout_seconds": 300}
 LOCAL_START_WAIT_S = 60.0
 LOCAL_START_ATTEMPTS = 2
+#: An existing cluster: how long the driver waits for the head's GCS port to accept connections
+#: (a head that is still starting, as right after ``ray start --head`` in a batch script).
+CLUSTER_WAIT_S = 20.0
+AUTH_MODE_ENV = "RAY_AUTH_MODE"
+#: Where Ray (2.60) reads the token once ``RAY_AUTH_MODE=token``, in its order of precedence.
+TOKEN_HELP = ("set RAY_AUTH_TOKEN to the head's token (`ray get-auth-token` on the head node), or "
+              "RAY_AUTH_TOKEN_PATH to a file holding it, or put it in ~/.ray/auth_token")
 
 
 class GridError(Geo6DError):
@@ -61,7 +73,11 @@ class GridResult:
 def start_ray(address: str | None = None, num_cpus: int | None = None, log=print) -> float:
     """Connect to ``address`` (or ``$RAY_ADDRESS``) or start a local instance; returns the seconds it took.
 
-    A running connection (``ray.is_initialized()``) is reused as it is.
+    A running connection (``ray.is_initialized()``) is reused as it is. An existing cluster with
+    token authentication (Ray 2.60's default once a token exists) is joined with the token found in
+    ``RAY_AUTH_TOKEN``, ``RAY_AUTH_TOKEN_PATH`` or ``~/.ray/auth_token`` (``RAY_AUTH_MODE=token``
+    is set when it is unset); a refusal, a missing token or a head that does not answer is a
+    :class:`GridError` of one line (:func:`_prepare_connection`).
     """
     import ray
 
@@ -70,8 +86,14 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, log=print
     address = address or os.environ.get("RAY_ADDRESS") or None
     t0 = time.perf_counter()
     if address:
-        ray.init(address=address, log_to_driver=False)
-        what = f"connected to the Ray cluster at {address}"
+        from ray.exceptions import AuthenticationError
+
+        auth = _prepare_connection(address)  # GridError (one line) when the cluster refuses this driver
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except (ConnectionError, AuthenticationError) as e:
+            raise GridError(f"could not connect to the Ray cluster at {address}: {_first_line(e)}") from None
+        what = f"connected to the Ray cluster at {address} with {auth}"
     else:
         # Ray replaces 127.0.0.1 by the machine's address unless multi-node support is off (as on
         # macOS/Windows): then every Ray process listens on the loopback only. Its child processes
@@ -109,6 +131,152 @@ def start_ray(address: str | None = None, num_cpus: int | None = None, log=print
     log(f"Ray: {what} in {dt:.1f} s ({res.get('CPU', 0):g} CPUs, {res.get('GPU', 0):g} GPUs, "
         f"{res.get('memory', 0) / 2**30:.1f} GiB task memory)")
     return dt
+
+
+def _prepare_connection(address: str) -> str:
+    """Before ``ray.init(address=...)``: the authentication Ray expects, and the cluster's answer.
+
+    Ray 2.60 sends its token only under ``RAY_AUTH_MODE=token``, which it sets by itself for a new
+    local instance (creating ``~/.ray/auth_token``) and for ``ray start --head`` when a token
+    exists, but never for a driver given an address. Here, when ``RAY_AUTH_MODE`` is unset and a
+    token is where Ray reads it (:func:`_auth_token_source`), token mode is turned on. Then the
+    head's GCS is asked once (:func:`_probe_gcs`): a refused token or a missing one is a
+    :class:`GridError` of one line naming what to set, instead of Ray's 20 connection attempts
+    (20-60 s of warnings) ending in a traceback. Returns how this driver authenticates, for the log.
+    """
+    mode = (os.environ.get(AUTH_MODE_ENV) or "").lower() or None
+    source = _auth_token_source()
+    if mode is None and source is not None:
+        _enable_token_auth()
+        mode = "token"
+    if mode == "token" and source is None:  # Ray's C++ GCS client would abort the process on this
+        raise GridError(f"{AUTH_MODE_ENV}=token but no Ray authentication token was found: {TOKEN_HELP}")
+    gcs = _reachable_gcs(address)
+    if gcs is not None:
+        _probe_gcs(gcs, address, mode, source)
+    return f"token authentication (token from {source})" if mode == "token" else "no authentication"
+
+
+def _auth_token_source() -> str | None:
+    """Where Ray would read its token: ``RAY_AUTH_TOKEN``, else the file ``$RAY_AUTH_TOKEN_PATH``,
+    else ``~/.ray/auth_token`` (Ray's order); None when there is none. Never the token itself."""
+    if os.environ.get("RAY_AUTH_TOKEN", "").strip():
+        return "RAY_AUTH_TOKEN"
+    path = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    if path:  # Ray treats an unreadable or empty file here as fatal, not as "no token"
+        try:
+            text = Path(path).read_text()
+        except OSError as e:
+            raise GridError(f"RAY_AUTH_TOKEN_PATH={path}: cannot read the Ray token file ({e.strerror})") from None
+        if not text.strip():
+            raise GridError(f"RAY_AUTH_TOKEN_PATH={path}: the Ray token file is empty")
+        return f"RAY_AUTH_TOKEN_PATH={path}"
+    default = Path.home() / ".ray" / "auth_token"
+    try:
+        return str(default) if default.read_text().strip() else None
+    except OSError:
+        return None
+
+
+def _enable_token_auth() -> None:
+    """``RAY_AUTH_MODE=token`` for this process and those it starts. Ray reads the variable into
+    its config once, on first use: reload it, as Ray does when it turns token mode on itself."""
+    from ray._raylet import Config
+
+    os.environ[AUTH_MODE_ENV] = "token"
+    Config.initialize("")
+
+
+def _reachable_gcs(address: str) -> str | None:
+    """The ``host:port`` of the cluster's GCS that ``ray.init(address)`` will dial, once it accepts
+    connections (waiting up to :data:`CLUSTER_WAIT_S`); None where Ray resolves the address itself
+    (``ray://``, ``auto`` without a cluster).
+
+    Ray dials a loopback address at the machine's own address unless multi-node support is off. A
+    head bound to the loopback only (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, as the local instance
+    and the tests start it) answers on 127.0.0.1 alone: then this driver stays on the loopback too.
+    """
+    from ray._common.network_utils import build_address, is_localhost, parse_address
+    from ray._private import ray_constants, services
+
+    if address.startswith("ray://"):
+        return None
+    try:
+        raw = services.get_ray_address_from_environment(address, None) if address == "auto" else address
+    except ConnectionError as e:  # "auto" and several local instances
+        raise GridError(f"--ray-address {address}: {_first_line(e)}") from None
+    parsed = parse_address(raw) if raw else None
+    if parsed is None:
+        return None  # ray.init says what is wrong with it
+    host, port = parsed
+    dialed = services.canonicalize_bootstrap_address(raw)
+    candidates = [dialed]
+    loopback = build_address(LOCAL_HOST, port)
+    if is_localhost(host) and dialed != loopback:
+        candidates.append(loopback)
+    deadline = time.monotonic() + CLUSTER_WAIT_S
+    while True:
+        for c in candidates:
+            if _accepts(c):
+                if c == loopback and c != dialed:
+                    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # as the local instance does
+                    ray_constants.ENABLE_RAY_CLUSTER = False
+                return c
+        if time.monotonic() > deadline:
+            raise GridError(f"no Ray cluster answers at {address} ({' or '.join(candidates)}, tried for "
+                            f"{CLUSTER_WAIT_S:.0f} s): is its head running, started with this port "
+                            f"(ray start --head --port=...)?")
+        time.sleep(0.5)
+
+
+def _accepts(host_port: str) -> bool:
+    """Does ``host:port`` accept a TCP connection within a second?"""
+    from ray._common.network_utils import parse_address
+
+    host, port = parse_address(host_port)
+    try:
+        socket.create_connection((host, int(port)), timeout=1.0).close()
+        return True
+    except OSError:
+        return False
+
+
+def _probe_gcs(gcs: str, address: str, mode: str | None, source: str | None) -> None:
+    """Ask the GCS at ``gcs`` for its cluster id with this process's credentials: GridError when it
+    refuses them. Any other failure is left to ``ray.init``, which retries and reports it."""
+    from ray._raylet import GcsClient
+
+    try:
+        with _stderr_silenced():  # Ray's C++ client also logs the refusal to fd 2
+            GcsClient(address=gcs)
+    except Exception as e:  # noqa: BLE001 - ray.exceptions.AuthenticationError, or an RPC error naming it
+        text = f"{type(e).__name__}: {e}"
+        if "AuthenticationError" not in text and "InvalidAuthToken" not in text and "Unauthenticated" not in text:
+            return
+        if mode == "token":
+            raise GridError(f"the Ray cluster at {address} refused this driver's authentication token (from "
+                            f"{source}): it is not the head's; {TOKEN_HELP}") from None
+        why = f" ({AUTH_MODE_ENV}={mode} here: unset it)" if mode else " and this driver has no token"
+        raise GridError(f"the Ray cluster at {address} requires token authentication{why}: {TOKEN_HELP}") from None
+
+
+@contextmanager
+def _stderr_silenced():
+    """File descriptor 2 to /dev/null for the block (C++ logging writes there, not to sys.stderr)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _first_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    return lines[0] if lines else type(e).__name__
 
 
 def _stop_ray_children() -> None:
@@ -209,71 +377,23 @@ def run_grid(plan: tasks.GridPlan, *, address: str | None = None, max_retries: i
     return result
 
 
+def summary(res: GridResult) -> str:
+    """One line of what a grid execution did (runs, tasks found done and run, wall and start-up)."""
+    ran = ", ".join(f"{n} {k}" for k, n in sorted(res.tasks_run.items())) or "none"
+    runs = [r for recs in res.records.values() for r in recs]
+    return (f"grid: {len(runs)} runs ({sum(r.status == 'done' for r in runs)} done, "
+            f"{sum(r.status.startswith('not run') for r in runs)} cannot run here); {res.tasks_total} tasks to "
+            f"finish them, {res.tasks_cached} found done, run now: {ran}; {res.wall_s:.1f} s wall of which Ray "
+            f"start-up {res.startup_s:.1f} s")
+
+
 def count_tasks(plan: tasks.GridPlan) -> int:
     """Tasks of the whole grid, finished ones included (the bar's total)."""
     jobs = plan.jobs()
     return len(plan.onboard) + sum(j.n_chunks + 2 for j in jobs)
 
 
-# ---- make tables ------------------------------------------------------------------------------
-
-def grid_groups(tables: str, subset: str, results: Path, all_datasets: bool = False, device: str = "cpu"
-                ) -> tuple[dict[str, list[tuple]], dict[str, str]]:
-    """``{table: [(spec, source or None)]}`` as the serial path builds them, and the missing datasets.
-
-    ``all_datasets`` (the dry run of the full subset): plan every paper dataset, present or not.
-    ``device``: where the backbone tasks run (part of each run's key: GPU results are cached apart).
-    """
-    groups, missing = {}, {}
-    for t in table_render.table_ids(tables):
-        if t not in table_render.CAPTIONS:
-            raise ConfigError(f"unknown table {t!r}; tables are {', '.join(table_render.CAPTIONS)}")
-        names = list(paper.DATASETS) if all_datasets and subset == "full" else None
-        specs, srcs = grid.grid_specs(t, subset, results, names)
-        if device != "cpu":
-            specs = [replace(s, inference=replace(s.inference, device=device)) for s in specs]
-        groups[t] = [(s, srcs.get(s.dataset)) for s in specs]
-        missing.update({d: f"{d} absent" for d in names or () if d not in srcs})
-    return groups, missing
-
-
-def tables_command_ray(out: Path, tables: str = "all", subset: str = "tiny", ray_address: str | None = None,
-                       chunk_images: int = tasks.CHUNK_IMAGES, device: str = "cpu", log=print
-                       ) -> dict[str, list[RunRecord]]:
-    """``make tables``: the grid on Ray (local by default), then results/tables/table{N}.{md,tex}.
-
-    Locally every task uses this process's torch thread count, as the serial path does, so both
-    give the same bytes; on a cluster each task uses the CPUs Ray gives it.
-    """
-    import torch
-
-    out = Path(out)
-    groups, _ = grid_groups(tables, subset, out, device=device)
-    local = not (ray_address or os.environ.get("RAY_ADDRESS"))
-    plan = tasks.plan_grid(groups, subset, out, chunk_images=chunk_images,
-                           threads=torch.get_num_threads() if local else None)
-    res = run_grid(plan, address=ray_address, log=log)
-    for t, recs in res.records.items():
-        table_render.write_table(t, recs, out, subset)
-    ran = ", ".join(f"{n} {k}" for k, n in sorted(res.tasks_run.items())) or "none"
-    runs = [r for recs in res.records.values() for r in recs]
-    log(f"grid: {len(runs)} runs ({sum(r.status == 'done' for r in runs)} done, "
-        f"{sum(r.status.startswith('not run') for r in runs)} cannot run here); {res.tasks_total} tasks to finish "
-        f"them, {res.tasks_cached} found done, run now: {ran}; {res.wall_s:.1f} s wall of which Ray start-up "
-        f"{res.startup_s:.1f} s")
-    log(f"tables written to {out / 'tables'}")
-    if res.failed:
-        first = next(iter(res.failed.items()))
-        raise GridError(f"{len(res.failed)} task(s) failed (first: {first[0]}: {first[1]}); logs in "
-                        f"{out / 'runs'}/<run>/logs; rerun to resume")
-    return res.records
-
-
 # ---- the dry run -----------------------------------------------------------------------------
-
-#: Feature width of each backbone (the matching cost scales with it when PCA is off).
-FEATURE_DIM = {"dinov2_vits14": 384, "dinov2_vitb14": 768, "dinov3_vits16": 384, "dinov3_vitb16": 768}
-
 
 @dataclass(frozen=True)
 class BenchTimes:
@@ -304,14 +424,15 @@ class BenchTimes:
         return cls(label, fixed, match, per_tpl, int(im["templates_per_object"]))
 
     def family(self, backbone: str) -> str:
-        return "classical" if backbone == grid.CLASSICAL else "vit"
+        return "classical" if backbone == CLASSICAL else "vit"
 
     def run_s(self, spec, n_instances: int) -> float:
         """Estimation time of a run: per instance, the fixed stages plus matching scaled by N_V and D."""
         from geo6dpose.onboarding.views import num_views
 
         f = self.family(spec.backbone)
-        d = spec.onboarding.pca_dim or FEATURE_DIM.get(spec.backbone, 256)
+        # the matching cost scales with the feature width when PCA is off
+        d = spec.onboarding.pca_dim or BACKBONES[spec.backbone].embed_dim
         nv = num_views(spec.onboarding.alpha_deg, spec.onboarding.delta_deg)
         return n_instances * (self.instance_fixed_s[f] + self.instance_matching_s[f] * nv / self.templates * d / 256)
 
@@ -360,7 +481,7 @@ def dry_run_text(plan: tasks.GridPlan, bench: BenchTimes | None) -> str:
         for p in runs:
             s = p.spec
             nv = num_views(s.onboarding.alpha_deg, s.onboarding.delta_deg)
-            size = p.size or (tasks.BOP19_TARGETS.get(s.dataset) if p.record is None or p.record.status != "done"
+            size = p.size or (dataset_spec(s.dataset).bop19_targets if p.record is None or p.record.status != "done"
                               else None)
             if p.job is not None:
                 status = f"to run, {p.job.n_chunks} chunk(s)"
@@ -389,15 +510,3 @@ def dry_run_text(plan: tasks.GridPlan, bench: BenchTimes | None) -> str:
               + (f"; estimated {_hms(grand)} here on one worker, {_hms(grand_all)} for every row not yet done "
                  f"(the tasks spread over the workers: divide by their number)" if bench else "")]
     return "\n".join(lines) + "\n"
-
-
-def dry_run_command(out: Path, tables: str = "all", subset: str = "tiny", chunk_images: int = tasks.CHUNK_IMAGES,
-                    bench_path: Path | None = None, device: str = "cpu", log=print) -> str:
-    """``make tables DRY_RUN=1``: print the plan, compute nothing."""
-    out = Path(out)
-    groups, missing = grid_groups(tables, subset, out, all_datasets=True, device=device)
-    plan = tasks.plan_grid(groups, subset, out, chunk_images=chunk_images, missing=missing)
-    bench_path = Path(bench_path or grid.REPO / "bench" / "results.json")
-    text = dry_run_text(plan, BenchTimes.load(bench_path) if bench_path.is_file() else None)
-    log(text)
-    return text

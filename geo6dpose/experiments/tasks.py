@@ -1,6 +1,6 @@
 """The experiment grid as a task graph: what to compute, in which pieces, and what is already done.
 
-A table's :class:`~geo6dpose.experiments.grid.RunSpec` list becomes, per run that can be done
+A table's :class:`~geo6dpose.experiments.specs.RunSpec` list becomes, per run that can be done
 here and is not finished yet:
 
 * **onboard** -- one task per (dataset, onboarding config, object): renders and describes the
@@ -29,9 +29,18 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from geo6dpose.experiments import grid
-from geo6dpose.experiments.grid import DataSource, RunRecord, RunSpec
-from geo6dpose.io import read_json, write_json
+import torch
+
+from geo6dpose import pipeline
+from geo6dpose.bop.results import ResultTable, read_results_csv, result_filename, write_results_csv
+from geo6dpose.config import OnboardingConfig
+from geo6dpose.datagen.sources import DataSource
+from geo6dpose.experiments import specs
+from geo6dpose.experiments.specs import RunRecord, RunSpec
+from geo6dpose.io import file_digest, read_json, write_json
+from geo6dpose.onboarding.onboard import database_dir, onboarding_key, resolve_template_distance
+from geo6dpose.paths import templates_cache
+from geo6dpose.runtime import retain_freed_memory
 
 #: Images per estimation task: ~1 min of one GPU at the paper's 0.92 s/image, small enough to
 #: spread LM-O's 200 images over 4 workers, large enough that loading the estimator is amortised.
@@ -40,11 +49,6 @@ CHUNK_IMAGES = 50
 #: is 3.0 GiB in ``make bench``; an estimator holds the run's template databases (~54 MiB per
 #: object at 396 templates) next to one backbone; evaluation renders the models for VSD.
 TASK_MEMORY = {"onboard": 4 << 30, "estimate": 3 << 30, "merge": 512 << 20, "evaluate": 2 << 30}
-#: BOP'19 test targets of the core datasets (Hodan et al., BOP challenge 2019/2020): images,
-#: instances, objects. Used by the dry-run plan when a dataset is absent.
-BOP19_TARGETS = {"lmo": (200, 1445, 8), "tless": (1000, 6423, 30), "tudl": (600, 600, 3),
-                 "icbin": (150, 2176, 2), "itodd": (721, 3041, 28), "hb": (300, 1630, 33),
-                 "ycbv": (900, 4123, 21)}
 
 
 # ---- the graph -------------------------------------------------------------------------------
@@ -54,7 +58,7 @@ class OnboardJob:
     """One object's template database under one onboarding config (one writer of its folder)."""
 
     src: DataSource
-    onboarding: grid.OnboardingConfig
+    onboarding: OnboardingConfig
     obj_id: int
     templates: Path  # template cache root
     key: str  # onboarding key (``onboarding.onboard.onboarding_key``)
@@ -72,8 +76,6 @@ class OnboardJob:
 
     @property
     def folder(self) -> Path:
-        from geo6dpose.onboarding.onboard import database_dir
-
         return database_dir(self.templates, self.key, self.obj_id)
 
 
@@ -102,8 +104,6 @@ class RunJob:
 
     @property
     def csv(self) -> Path:
-        from geo6dpose.bop.results import result_filename
-
         return self.out / result_filename("geo6d" + self.key, self.src.name, "test")
 
     @property
@@ -154,8 +154,6 @@ def plan_grid(groups: dict[str, list[tuple[RunSpec, DataSource | None]]], subset
     reductions (the PCA fit of onboarding) round differently with another thread count.
     Reads only JSON (targets, camera, model-file digests): no mask, image or model is decoded.
     """
-    from geo6dpose.paths import templates_cache
-
     results = Path(results).resolve()
     templates = Path(templates or templates_cache()).resolve()
     missing = dict(missing or {})
@@ -163,25 +161,25 @@ def plan_grid(groups: dict[str, list[tuple[RunSpec, DataSource | None]]], subset
     deps: dict[str, list[tuple]] = {}
     tables: dict[str, list[PlannedRun]] = {}
     runs_by_key: dict[str, RunJob] = {}
-    for t, specs in groups.items():
+    for t, table_runs in groups.items():
         planned = []
-        for spec, src in specs:
+        for spec, src in table_runs:
             key = spec.key(subset)
             out = results / "runs" / key
             if src is None:
                 why = [missing.get(spec.dataset, f"{spec.dataset} not found")]
-                if not grid.weights_available(spec.backbone):
+                if not specs.weights_available(spec.backbone):
                     why.append(f"{spec.backbone} weights absent")
                 planned.append(PlannedRun(spec, RunRecord(spec, "not run: " + "; ".join(why))))
                 continue
-            if (rec := grid.cached_record(spec, out)) is not None:
+            if (rec := specs.cached_record(spec, out)) is not None:
                 planned.append(PlannedRun(spec, rec))
+                continue
+            if (reason := specs.skip_reason(spec, src, subset)) is not None:  # before any file is read
+                planned.append(PlannedRun(spec, RunRecord(spec, reason)))
                 continue
             job = runs_by_key.get(key) or _run_job(spec, src, subset, key, out, chunk_images, threads)
             size = (len(job.images), job.n_instances, len(job.obj_ids))
-            if (reason := grid.skip_reason(spec, src, subset)) is not None:
-                planned.append(PlannedRun(spec, RunRecord(spec, reason), size=size, obj_ids=job.obj_ids))
-                continue
             if key not in runs_by_key:  # the same run listed twice is one job
                 runs_by_key[key] = job
                 deps[key] = [onboard.setdefault(j.ident, j).ident
@@ -194,10 +192,8 @@ def plan_grid(groups: dict[str, list[tuple[RunSpec, DataSource | None]]], subset
 
 def _run_job(spec: RunSpec, src: DataSource, subset: str, key: str, out: Path, chunk_images: int,
              threads: int | None) -> RunJob:
-    from geo6dpose.bop.dataset import BopDataset
-
-    ds = BopDataset(src.root, src.name, "test")
-    targets = grid.run_targets(spec, ds, src)
+    ds = src.dataset()
+    targets = pipeline.select_targets(ds, specs.dataset_run(spec, src))
     images = tuple(sorted({(t.scene_id, t.im_id) for t in targets}))
     known = set(ds.obj_ids)
     # cnos-conf keeps every confident detection, of any object of the dataset
@@ -209,10 +205,7 @@ def _run_job(spec: RunSpec, src: DataSource, subset: str, key: str, out: Path, c
 
 
 def _onboard_jobs(job: RunJob, templates: Path, results: Path, threads: int | None) -> list[OnboardJob]:
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.onboarding.onboard import onboarding_key, resolve_template_distance
-
-    ds = BopDataset(job.src.root, job.src.name, "test")
+    ds = job.src.dataset()
     # onboard_dataset's key: the config as it resolves it, the first test image's camera
     # (onboard_task checks that the folder it gets is this one)
     s0 = ds.scene_ids[0]
@@ -226,14 +219,10 @@ def _onboard_jobs(job: RunJob, templates: Path, results: Path, threads: int | No
 
 def onboard_done(j: OnboardJob) -> bool:
     """The database exists and was built from the current model file (onboard_dataset's rule)."""
-    from geo6dpose.io import file_digest
-
     meta = j.folder / "meta.json"
     if not meta.is_file():
         return False
-    from geo6dpose.bop.dataset import BopDataset
-
-    model = Path(BopDataset(j.src.root, j.src.name, "test").models_path) / f"obj_{j.obj_id:06d}.ply"
+    model = Path(j.src.dataset().models_path) / f"obj_{j.obj_id:06d}.ply"
     return read_json(meta).get("model_digest") == file_digest(model)
 
 
@@ -269,10 +258,6 @@ class _TaskLog:
 
 
 def _task_start(log: _TaskLog, what: str, threads: int | None = None) -> None:
-    import torch
-
-    from geo6dpose.runtime import retain_freed_memory
-
     retain_freed_memory()  # what the command line does for the serial path (~10 % faster CPU forwards)
     if threads:
         torch.set_num_threads(threads)
@@ -281,15 +266,11 @@ def _task_start(log: _TaskLog, what: str, threads: int | None = None) -> None:
 
 def onboard_task(j: OnboardJob) -> dict:
     """Build one object's template database (or find it done). Returns its folder and timings."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.onboarding.onboard import onboard_dataset
-
     log = _TaskLog(j.log_dir / f"{j.src.name}_{j.key}_obj{j.obj_id:06d}.log")
     _task_start(log, j.name, j.threads)
     cached = onboard_done(j)
-    ds = BopDataset(j.src.root, j.src.name, "test")
-    folder = onboard_dataset(ds, [j.obj_id], j.onboarding, j.templates, device=j.device, progress=False,
-                             log=log)[j.obj_id]
+    folder = pipeline.onboard(j.src.dataset(), [j.obj_id], j.onboarding, templates=j.templates, device=j.device,
+                              log=log)[j.obj_id]
     if Path(folder) != j.folder:  # the planned key must be the one onboard_dataset uses
         raise RuntimeError(f"{j.name}: onboarded into {folder}, planned {j.folder}")
     log(f"done in {log.wall():.1f} s")
@@ -298,37 +279,30 @@ def onboard_task(j: OnboardJob) -> dict:
 
 def estimate_task(job: RunJob, i: int, *onboarded: dict) -> dict:
     """Estimate chunk ``i`` of ``job`` into its chunk CSV + side file (or find it done)."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.bop.results import write_results_csv
-    from geo6dpose.inference.runner import estimate_dataset, load_estimator
-
     log = _TaskLog(job.out / "logs" / f"estimate_{job.chunk_csv(i).stem}.log")
     _task_start(log, f"{job.name}: chunk {i + 1}/{job.n_chunks} ({len(job.chunk(i))} images)", job.threads)
     csv = job.chunk_csv(i)
     if chunk_done(job, i):
         log("already done")
         return {"chunk": i, "csv": str(csv), "cached": True, "wall_s": 0.0}
-    ds = BopDataset(job.src.root, job.src.name, "test")
-    images = set(job.chunk(i))
-    targets = [t for t in grid.run_targets(job.spec, ds, job.src) if (t.scene_id, t.im_id) in images]
-    priors = grid.run_priors(job.spec, ds, job.src, targets)
-    obj_ids = sorted({p.obj_id for ps in priors.values() for p in ps} & set(ds.obj_ids))
+    ds = job.src.dataset()
+    run = specs.dataset_run(job.spec, job.src, images=job.chunk(i))
+    priors = pipeline.build_priors(ds, run, pipeline.select_targets(ds, run))
+    obj_ids = pipeline.prior_objects(priors, ds)
     extra = {"protocol": job.spec.protocol, "data": job.src.label}
     if not obj_ids:  # no instance in these images: an empty chunk
         write_results_csv(csv, [])
         write_json(Path(str(csv) + ".info.json"), {"n_images": 0, "n_estimates": 0, "images": [], **extra})
     else:
         templates = {o["obj_id"]: Path(o["folder"]) for o in onboarded}
-        est = load_estimator(ds, templates[obj_ids[0]].parent, job.spec.inference, obj_ids)
-        estimate_dataset(ds, est, priors, csv, progress=False, log=log, extra_info=extra)
+        est = pipeline.make_estimator(ds, {o: templates[o] for o in obj_ids}, job.spec.inference, obj_ids)
+        pipeline.estimate(ds, est, priors, csv, extra_info=extra, log=log)
     log(f"done in {log.wall():.1f} s")
     return {"chunk": i, "csv": str(csv), "cached": False, "wall_s": log.wall(), "host": socket.gethostname()}
 
 
 def merge_task(job: RunJob, *chunks: dict) -> dict:
     """The chunk CSVs, in image order, into the run's one CSV; their side files into one."""
-    from geo6dpose.bop.results import ResultTable, read_results_csv, write_results_csv
-
     log = _TaskLog(job.out / "logs" / "merge.log")
     _task_start(log, f"{job.name}: merge {job.n_chunks} chunk(s)")
     if not merge_done(job):
@@ -371,23 +345,18 @@ def merge_infos(infos: list[dict], csv_name: str, chunks: tuple[dict, ...] = ())
 
 def evaluate_task(job: RunJob, merged: dict) -> dict:
     """BOP'19 scores of the run's CSV, then ``run.json`` (last: the run is done)."""
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.bop.scoring import run_evaluation
-
     log = _TaskLog(job.out / "logs" / "evaluate.log")
     _task_start(log, f"{job.name}: evaluate", job.threads)
     if not evaluate_done(job):
-        ds = BopDataset(job.src.root, job.src.name, "test")
-        targets = grid.run_targets(job.spec, ds, job.src)
-        targets_path = job.out / "targets.json"
-        write_json(targets_path, [vars(t) for t in targets])
-        scores = run_evaluation(job.src.root, job.src.name, "test", job.csv, targets_path=targets_path,
-                                out_dir=job.out, progress=False)
+        ds = job.src.dataset()
+        targets = pipeline.select_targets(ds, specs.dataset_run(job.spec, job.src))
+        targets_path = pipeline.write_targets(targets, job.out / "targets.json")
+        scores = pipeline.evaluate(ds, job.csv, targets_path, job.out)
         info = read_json(str(job.csv) + ".info.json")
         wall = merged.get("estimate_wall_s", 0.0) + merged.get("wall_s", 0.0) + log.wall()
-        rec = grid.finish_run(job.spec, job.src, job.out, scores, info, len(targets), wall,
-                              executor="task graph", chunks=job.n_chunks, chunk_images=job.chunk_images)
-        log(f"AR {rec.ar:.1f}  {rec.time_per_image:.3f} s/img")
+        rec = specs.finish_run(job.spec, job.src, job.out, scores, info, len(targets), wall,
+                               executor="task graph", chunks=job.n_chunks, chunk_images=job.chunk_images)
+        log(f"AR {specs.fmt_number(rec.ar)}  {specs.fmt_number(rec.time_per_image, 3)} s/img")
     log(f"done in {log.wall():.1f} s")
     return {"run": job.key, "wall_s": log.wall()}
 
@@ -455,12 +424,20 @@ def build_tasks(plan: GridPlan) -> list[Task]:
     return tasks
 
 
-def run_serially(plan: GridPlan) -> dict[str, list[RunRecord]]:
-    """Execute ``plan``'s tasks in this process, in dependency order (what Ray does in parallel)."""
+def run_serially(plan: GridPlan, log=None) -> dict[str, list[RunRecord]]:
+    """The serial executor: ``plan``'s tasks in this process, in dependency order (what
+    :func:`geo6dpose.experiments.ray_grid.run_grid` does in parallel). ``log``: a line per task."""
     results: dict[str, object] = {}
     for task in build_tasks(plan):
+        if log:
+            log(f"  {task.id.split(':')[0]} {_task_name(task)}")
         results[task.id] = task.fn(*[results[a.id] if isinstance(a, Dep) else a for a in task.args])
     return collect_records(plan)
+
+
+def _task_name(task: Task) -> str:
+    job = task.args[0]
+    return job.name + (f" chunk {task.args[1] + 1}/{job.n_chunks}" if task.kind == "estimate" else "")
 
 
 def collect_records(plan: GridPlan) -> dict[str, list[RunRecord]]:
@@ -468,7 +445,7 @@ def collect_records(plan: GridPlan) -> dict[str, list[RunRecord]]:
     out = {}
     for t, runs in plan.tables.items():
         out[t] = [p.record if p.record is not None else
-                  (grid.cached_record(p.spec, p.job.out) or RunRecord(p.spec, "failed: see the logs in "
+                  (specs.cached_record(p.spec, p.job.out) or RunRecord(p.spec, "failed: see the logs in "
                                                                        f"{p.job.out / 'logs'}"))
                   for p in runs]
     return out

@@ -32,7 +32,6 @@ BACKBONE=<name>`` fetches them.
 """
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +47,7 @@ from geo6dpose.errors import ConfigError, DataError, WeightsError
 from geo6dpose.features import classical
 from geo6dpose.features.vit import Bf16ViT, DinoViT, ViTArch, interpolate_pos_embed
 from geo6dpose.io import atomic_write, read_image
+from geo6dpose.paths import weights_dir
 
 CROP_PATCH_PX = 14  # crop pixels per grid cell, for every backbone (see module docstring)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -59,6 +59,9 @@ RANDOM_INIT_SEED = 0
 #: allocator, 8-crop ones (44 MB, above glibc's mmap threshold) are page-faulted on every op.
 BF16_MICRO_BATCH = 2
 _DINOV2_URL = "https://dl.fbaipublicfiles.com/dinov2/{arch}/{arch}{reg}_pretrain.pth"
+
+
+CLASSICAL = "classical"  # the weight-free backbone's name (geo6dpose.features.classical)
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,8 @@ class BackboneSpec:
         url: official checkpoint URL (``None``: DINOv3 links are issued per user after the
             licence form; classical has no weights).
         hf_id: Hugging Face hub id of the converted weights.
+        title: the name papers and captions print (``DINOv2-B``).
+        short: the compact name of table rows (``DINOv2b``).
     """
 
     name: str
@@ -85,6 +90,8 @@ class BackboneSpec:
     ffn: str
     url: str | None
     hf_id: str | None
+    title: str = ""
+    short: str = ""
 
     def vit_arch(self) -> ViTArch:
         """The compact-ViT architecture (DINOv2 only); ``_reg`` models resample as torch.hub does."""
@@ -100,13 +107,15 @@ def _dinov2(size: str, dim: int, depth: int, heads: int, reg: bool) -> BackboneS
         name=arch + ("_reg" if reg else ""), family="dinov2", embed_dim=dim, depth=depth, heads=heads,
         patch_size=14, registers=4 if reg else 0, ffn="swiglu" if size == "g" else "mlp",
         url=_DINOV2_URL.format(arch=arch, reg="_reg4" if reg else ""),
-        hf_id=f"facebook/dinov2-with-registers-{hf}" if reg else f"facebook/dinov2-{hf}")
+        hf_id=f"facebook/dinov2-with-registers-{hf}" if reg else f"facebook/dinov2-{hf}",
+        title=f"DINOv2-{size.upper()}" + (" (registers)" if reg else ""), short=f"DINOv2{size}" + ("reg" if reg else ""))
 
 
 def _dinov3(size: str, dim: int, heads: int) -> BackboneSpec:
     return BackboneSpec(name=f"dinov3_vit{size}16", family="dinov3", embed_dim=dim, depth=12, heads=heads,
                         patch_size=16, registers=4, ffn="mlp", url=None,
-                        hf_id=f"facebook/dinov3-vit{size}16-pretrain-lvd1689m")
+                        hf_id=f"facebook/dinov3-vit{size}16-pretrain-lvd1689m", title=f"DINOv3-{size.upper()}",
+                        short=f"DINOv3{size}")
 
 
 BACKBONES: dict[str, BackboneSpec] = {
@@ -116,8 +125,8 @@ BACKBONES: dict[str, BackboneSpec] = {
               _dinov2("l", 1024, 24, 16, reg), _dinov2("g", 1536, 40, 24, reg))
 }
 BACKBONES.update({s.name: s for s in (_dinov3("s", 384, 6), _dinov3("b", 768, 12))})
-BACKBONES["classical"] = BackboneSpec("classical", "classical", classical.FEATURE_DIM, 0, 0, CROP_PATCH_PX,
-                                      0, "none", None, None)
+BACKBONES[CLASSICAL] = BackboneSpec(CLASSICAL, "classical", classical.FEATURE_DIM, 0, 0, CROP_PATCH_PX,
+                                     0, "none", None, None, title="classical", short="classical")
 
 
 class Backbone:
@@ -186,11 +195,6 @@ class Backbone:
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
                     feats = self._forward(x)
         return feats.float().reshape(images.shape[0], self.grid, self.grid, -1)
-
-
-def weights_dir() -> Path:
-    """``$GEO6D_WEIGHTS`` (when set and non-empty), else ``~/.cache/geo6dpose/weights``."""
-    return Path(os.environ.get("GEO6D_WEIGHTS") or Path.home() / ".cache" / "geo6dpose" / "weights").expanduser()
 
 
 def default_weights_path(name: str) -> Path:

@@ -255,7 +255,7 @@ def mutual_nearest_neighbours(scene_desc: torch.Tensor, template_desc: torch.Ten
         template_valid: (V x Nmax) bool.
         chunk: templates per similarity block; None = sized so the block stays in cache.
         dtype: matmul dtype (``torch.bfloat16`` uses AMX on CPU; similarities are then rounded to
-            bf16, which creates ties and changes some matches -- see ``bench/kernels.py``).
+            bf16, which creates ties and changes some matches -- see :mod:`geo6dpose.diagnostics.bench_kernels`).
         normalize: L2-normalise both descriptor sets here (cosine similarity). Pass False only if
             the caller already did (saves one pass over the database).
         backend: "auto" (numba reductions on CPU, torch elsewhere), "numba" or "torch".

@@ -13,12 +13,18 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from geo6dpose.bop import protocols
+from geo6dpose.bop.dataset import BopDataset
+from geo6dpose.bop.results import PoseEstimate, parse_result_filename, write_results_csv
 from geo6dpose.config import BackboneConfig, InferenceConfig, from_dict, to_dict
 from geo6dpose.errors import ConfigError, DataError
+from geo6dpose.features.backbones import load_backbone
 from geo6dpose.inference.estimator import STAGES, Geo6DPoseEstimator, InstanceInput, ObjectModel, fallback_kind
+from geo6dpose.inference.refine import surface_samples
 from geo6dpose.io import write_json
 from geo6dpose.onboarding.database import TemplateDatabase
 from geo6dpose.onboarding.templates import model_centre
+from geo6dpose.paths import datasets_root
 from geo6dpose.provenance import provenance
 
 
@@ -40,8 +46,6 @@ def find_databases(templates: str | Path) -> dict[int, Path]:
 def object_models(dataset, obj_ids, n_points: int, seed: int, surface_points: int = 0) -> dict[int, ObjectModel]:
     """``{obj_id: ObjectModel}``: ``n_points`` seeded model points for the WAE and, when
     ``surface_points > 0``, that many seeded surface samples with normals for the ICP refiner."""
-    from geo6dpose.inference.refine import surface_samples
-
     out = {}
     for oid in obj_ids:
         mesh = dataset.model(oid)
@@ -57,8 +61,6 @@ def object_models(dataset, obj_ids, n_points: int, seed: int, surface_points: in
 def load_estimator(dataset, templates: str | Path, cfg: InferenceConfig = InferenceConfig(),
                    obj_ids: list[int] | None = None, backbone=None) -> Geo6DPoseEstimator:
     """Estimator over the onboarded objects of ``dataset`` (backbone rebuilt from the databases' config)."""
-    from geo6dpose.features.backbones import load_backbone
-
     found = find_databases(templates)
     obj_ids = sorted(found) if obj_ids is None else obj_ids
     missing = [o for o in obj_ids if o not in found]
@@ -86,8 +88,6 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
     Returns:
         the side-file dict.
     """
-    from geo6dpose.bop.results import PoseEstimate, write_results_csv
-
     rows, images, fallbacks, refined = [], [], Counter(), Counter()
     depth_cleaned = 0  # depth pixels the input check set to 0 (NaN/inf, negative, beyond 100 m)
     stage_total = dict.fromkeys(STAGES, 0.0)
@@ -142,29 +142,39 @@ def estimate_dataset(dataset, estimator: Geo6DPoseEstimator, priors: dict, out_c
     return info
 
 
-def estimate_command(a) -> dict:
-    """``geo6dpose estimate``: protocol -> priors -> estimator -> CSV."""
-    from dataclasses import replace
+def run_estimate(dataset: str, templates: str | Path, out: str | Path, *, dataset_root: str | Path | None = None,
+                 split: str = "test", detections: str = "gt", protocol: str | None = None,
+                 targets: str | Path | None = None, max_images: int | None = None, size_gate: bool = False,
+                 inference: InferenceConfig = InferenceConfig(), log=print) -> dict:
+    """``geo6dpose estimate``: protocol -> priors -> estimator -> the result CSV ``out`` + side file.
 
-    from geo6dpose.bop import protocols
-    from geo6dpose.bop.dataset import BopDataset
-    from geo6dpose.bop.results import parse_result_filename
-    from geo6dpose.paths import datasets_root
+    Args:
+        dataset, dataset_root, split: the BOP dataset (root default :func:`geo6dpose.paths.datasets_root`).
+        templates: the template database folder ``onboard`` printed (see :func:`find_databases`).
+        out: result CSV, named ``{method}_{dataset}-{split}.csv`` as BOP requires (checked first).
+        detections: ``"gt"`` (GT visible masks) or a CNOS detections JSON.
+        protocol: detection prior (:func:`geo6dpose.bop.protocols.build_priors`); None = ``gt`` for
+            ``detections="gt"``, else ``cnos-tgt``.
+        targets: targets JSON (None = the dataset's ``test_targets_bop19.json``).
+        max_images: the first N target images only.  size_gate: reject masks implausible for the
+            object's size.  inference: estimator options (selector, top_k, device, refine, ...).
 
-    parse_result_filename(Path(a.out).name)  # fail before the work, not after
-    ds = BopDataset(datasets_root(a.dataset_root), a.dataset, a.split)
-    protocol = a.protocol or ("gt" if a.detections == "gt" else "cnos-tgt")
-    if (protocol == "gt") != (a.detections == "gt"):
+    Returns:
+        the side-file dict (:func:`estimate_dataset`).
+    """
+    parse_result_filename(Path(out).name)  # fail before the work, not after
+    ds = BopDataset(datasets_root(dataset_root), dataset, split)
+    protocol = protocol or ("gt" if detections == "gt" else "cnos-tgt")
+    if (protocol == "gt") != (detections == "gt"):
         raise ConfigError("--protocol gt goes with --detections gt; the CNOS protocols need a detections JSON")
-    targets = ds.targets(a.targets)
-    images = sorted({(t.scene_id, t.im_id) for t in targets})
-    if a.max_images:
-        images = images[: a.max_images]
+    wanted = ds.targets(targets)
+    images = sorted({(t.scene_id, t.im_id) for t in wanted})
+    if max_images:
+        images = images[:max_images]
     chosen = set(images)
-    priors = protocols.build_priors(ds, protocol, detections_path=None if a.detections == "gt" else a.detections,
-                                    targets=[t for t in targets if (t.scene_id, t.im_id) in chosen],
-                                    size_gate=a.size_gate)
-    cfg = replace(InferenceConfig(), selector=a.selector, top_k=a.top_k, device=a.device,
-                  refine=getattr(a, "refine", "none"))
-    est = load_estimator(ds, a.templates, cfg)
-    return estimate_dataset(ds, est, priors, a.out, extra_info={"protocol": protocol, "detections": a.detections})
+    priors = protocols.build_priors(ds, protocol, detections_path=None if detections == "gt" else detections,
+                                    targets=[t for t in wanted if (t.scene_id, t.im_id) in chosen],
+                                    size_gate=size_gate)
+    est = load_estimator(ds, templates, inference)
+    return estimate_dataset(ds, est, priors, out, extra_info={"protocol": protocol, "detections": detections},
+                            log=log)

@@ -21,35 +21,10 @@ import time
 from pathlib import Path
 
 from geo6dpose.errors import ConfigError, DataError
-from geo6dpose.paths import REPO
+from geo6dpose.report import book_offline
+from geo6dpose.report.book_sources import BOOK, BOOK_FILES, NOTEBOOKS, jupyter_book_executable, toc_files  # noqa: F401
 
-BOOK = REPO / "book"
-NOTEBOOKS = REPO / "notebooks"
-BOOK_FILES = ("_config.yml", "_toc.yml", "references.bib", "intro.md", "bibliography.md")
 _EXECUTED = re.compile(r"(\S+\.md): Executed notebook in ([0-9.]+) seconds")
-
-
-def toc_files(toc: Path) -> list[str]:
-    """The ``file:`` entries (and ``root``) of a Jupyter Book ``_toc.yml``, without suffix."""
-    import yaml
-
-    try:
-        data = yaml.safe_load(toc.read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise DataError(toc, f"unreadable table of contents: {e}") from None
-
-    def walk(node):
-        if isinstance(node, dict):
-            for k, v in node.items():
-                if k in ("file", "root") and isinstance(v, str):
-                    yield v
-                else:
-                    yield from walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                yield from walk(v)
-
-    return list(walk(data))
 
 
 def stage(src: Path) -> Path:
@@ -77,14 +52,6 @@ def stage(src: Path) -> Path:
     return src
 
 
-def jupyter_book_executable() -> str:
-    exe = Path(sys.executable).with_name("jupyter-book")
-    found = str(exe) if exe.is_file() else shutil.which("jupyter-book")
-    if not found:
-        raise ConfigError("jupyter-book not found: install the project's environment (make setup)")
-    return found
-
-
 def build() -> tuple[int, dict[str, float], float]:
     """Stage, build and execute; returns (exit code, {notebook: execution s}, total build s)."""
     t0 = time.perf_counter()
@@ -104,9 +71,7 @@ def build() -> tuple[int, dict[str, float], float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from geo6dpose.experiments import book_offline
-
-    ap = argparse.ArgumentParser(prog="python -m geo6dpose.experiments.book_build",
+    ap = argparse.ArgumentParser(prog="python -m geo6dpose.report.book_build",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--list-external-urls", nargs="?", const=BOOK / "_build" / "html", type=Path, metavar="HTML_DIR",
                     help="print the external URLs of a built book (default book/_build/html) instead of building")

@@ -5,13 +5,14 @@ experiment, not this boilerplate).
 paper's AR; blue: ours), the table (``tables.table_rows`` plus each run's data and the backbone it
 actually used) and the caption (``tables.table_caption``: what the runs used, then the paper's
 setup), so every label on a table page comes from the same honest-label rules
-(:mod:`geo6dpose.experiments.labels`). :func:`glue_paper_vs_ours` is what a page's one (hidden) cell
+(:mod:`geo6dpose.report.labels`). :func:`glue_paper_vs_ours` is what a page's one (hidden) cell
 calls: it prints the setup lines, glues the three for the page's ``{glue:figure}`` directives
 (keys :func:`glue_keys`) and returns the table.
 """
 from __future__ import annotations
 
-from geo6dpose.experiments import grid, tables
+from geo6dpose.experiments import grid
+from geo6dpose.report import tables
 
 
 def backbone_used(record: grid.RunRecord) -> str:
@@ -78,7 +79,7 @@ def glue_keys(table: str) -> dict[str, str]:
 def setup_lines(records: list[grid.RunRecord], sources: dict, subset: str) -> list[str]:
     """What a table page prints above its chart: our hardware beside the paper's, each data
     source, and how many of the table's runs were done here."""
-    from geo6dpose.experiments import paper
+    from geo6dpose.report import paper
     from geo6dpose.provenance import hardware_label
 
     done = sum(r.status == "done" for r in records)

@@ -19,10 +19,14 @@ import re
 from dataclasses import dataclass
 from typing import Iterable
 
-CLASSICAL = "classical"
+from geo6dpose.features.backbones import BACKBONES, CLASSICAL
 
-BACKBONE_TITLES = {"dinov2_vits14": "DINOv2-S", "dinov2_vitb14": "DINOv2-B", "dinov3_vits16": "DINOv3-S",
-                   "dinov3_vitb16": "DINOv3-B", CLASSICAL: "classical"}
+
+def backbone_title(name: str) -> str:
+    """The printed name of backbone ``name`` (its spec's title; unknown names as they are)."""
+    spec = BACKBONES.get(name)
+    return spec.title if spec is not None and spec.title else name
+
 PROTOCOL_TITLES = {"gt": "GT masks", "cnos-tgt": "CNOS-tgt detections", "cnos-conf": "CNOS-conf detections",
                    "cnos-count": "CNOS-count detections"}
 
@@ -102,13 +106,13 @@ def standin_row(row: str, replaced: str, backbone: str = CLASSICAL) -> str:
             words.append(w)
     if short not in words and not any(w.startswith(short + "-") for w in words):
         words.append(short)
-    return " ".join(words) + f" (stand-in for {BACKBONE_TITLES.get(replaced, replaced)})"
+    return " ".join(words) + f" (stand-in for {backbone_title(replaced)})"
 
 
 def describe_runs(facts: RunFacts) -> str:
     """``"tiny subset, GT masks, classical backbone"``: what a set of runs used, in words."""
     protos = ", ".join(PROTOCOL_TITLES.get(p, p) for p in sorted(facts.protocols)) or "no runs"
     names = sorted(facts.backbones)
-    bbs = ", ".join(BACKBONE_TITLES.get(b, b) for b in names) or "no backbone"
+    bbs = ", ".join(backbone_title(b) for b in names) or "no backbone"
     weight_free = " (weight-free)" if names == [CLASSICAL] else ""
     return f"{facts.subset} subset, {protos}, {bbs} backbone{weight_free}"

@@ -5,9 +5,11 @@ Every table in the book labels these as "paper" values; nothing here is ever use
 """
 from __future__ import annotations
 
-DATASETS = ("lmo", "tless", "tudl", "icbin", "itodd", "hb", "ycbv")
-DATASET_TITLES = {"lmo": "LM-O", "tless": "T-LESS", "tudl": "TUD-L", "icbin": "IC-BIN", "itodd": "ITODD",
-                  "hb": "HB", "ycbv": "YCB-V"}
+from geo6dpose.bop.dataset import DATASET_SPECS
+
+# The paper's dataset columns: the BOP core datasets in their table order (facts on the dataset spec).
+DATASETS = tuple(DATASET_SPECS)
+DATASET_TITLES = {d: s.title for d, s in DATASET_SPECS.items()}
 
 # Table 1: coarse methods on the 7 core datasets (AR per dataset, average, time s).
 TABLE1 = {

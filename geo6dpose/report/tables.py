@@ -1,14 +1,17 @@
 """The paper's tables rendered from the grid's run records (``make tables``): one row per run,
 an honest caption (what the runs used, then the paper's setup), Markdown and LaTeX.
 
-:mod:`geo6dpose.experiments.grid` says what to run and runs it; this module only shows it.
+:mod:`geo6dpose.experiments.grid` runs the grid; this module only shows its records.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from geo6dpose.experiments import labels
-from geo6dpose.experiments.grid import NO_GT_SCORE, RunRecord, fmt_number, run_table
+from geo6dpose.report import labels
+from geo6dpose.errors import ConfigError
+from geo6dpose.experiments.specs import NO_GT_SCORE, RunRecord, fmt_number
+from geo6dpose.io import atomic_write
+from geo6dpose.provenance import hardware_label
 
 
 def table_rows(records: list[RunRecord]) -> list[dict]:
@@ -72,31 +75,19 @@ def table_caption(table: str, subset: str, records: list[RunRecord], hardware: s
 
 
 def table_ids(tables: str = "all") -> list[str]:
-    """``"all"`` or ``"2,6"`` -> the table ids."""
-    return list(CAPTIONS) if tables == "all" else [t.strip() for t in tables.split(",")]
+    """``"all"`` or ``"2,6"`` -> the table ids (ConfigError for an unknown one)."""
+    ids = list(CAPTIONS) if tables == "all" else [t.strip() for t in tables.split(",")]
+    for t in ids:
+        if t not in CAPTIONS:
+            raise ConfigError(f"unknown table {t!r}; tables are {', '.join(CAPTIONS)}")
+    return ids
 
 
 def write_table(t: str, recs: list[RunRecord], out: Path, subset: str) -> None:
     """Render one table's records to ``out/tables/table{t}.{md,tex}`` (atomic writes)."""
-    from geo6dpose.io import atomic_write
-    from geo6dpose.provenance import hardware_label
-
     rows = table_rows(recs)
     cap = table_caption(t, subset, recs, hardware_label())
     with atomic_write(Path(out) / "tables" / f"table{t}.md") as f:
         f.write(render_markdown(rows, cap))
     with atomic_write(Path(out) / "tables" / f"table{t}.tex") as f:
         f.write(render_latex(rows, cap, f"tab:table{t}"))
-
-
-def tables_command(out: Path, tables: str = "all", subset: str = "tiny", log=print) -> dict[str, list[RunRecord]]:
-    """``make tables --serial``: run every table's grid in this process and write
-    results/tables/table{N}.{md,tex} (``geo6dpose.experiments.ray_grid`` runs the same grid on Ray)."""
-    done = {}
-    for t in table_ids(tables):
-        log(f"Table {t} ({subset} subset)")
-        recs = run_table(t, subset, out, log)
-        write_table(t, recs, out, subset)
-        done[t] = recs
-    log(f"tables written to {out / 'tables'}")
-    return done
