@@ -25,6 +25,7 @@ from geo6dpose.bop.results import PoseEstimate, ResultTable
 from geo6dpose.bop.scoring import evaluate
 from geo6dpose.config import BackboneConfig, InferenceConfig, OnboardingConfig
 from geo6dpose.datagen.sources import LMO_IMAGE, lmo_image_dataset
+from geo6dpose import pipeline
 from geo6dpose.diagnostics.bench_floors import STAGE_NAMES, TOP_K, ransac_flops, record, vit_flops, wae_flops
 from geo6dpose.features.backbones import load_backbone
 from geo6dpose.features.patches import foreground_patches
@@ -33,7 +34,7 @@ from geo6dpose.inference import crop as cropping
 from geo6dpose.inference.crop import scene_cloud
 from geo6dpose.inference.estimator import Geo6DPoseEstimator, InstanceInput
 from geo6dpose.inference.matching import match_layout, template_scores
-from geo6dpose.inference.runner import load_estimator, object_models
+from geo6dpose.inference.runner import object_models
 from geo6dpose.onboarding.database import TemplateDatabase
 from geo6dpose.onboarding.onboard import onboard_dataset
 
@@ -243,7 +244,7 @@ def bench_image(ds, device, timer, machine, quick: bool, cache: Path, vit_db_dir
     for name in ("fp32", "bf16 matching"):
         bdt, mdt = PRECISIONS[name]
         cfg = InferenceConfig(device=str(device), dtype=bdt, matching_dtype=mdt)
-        est = load_estimator(ds, next(iter(dirs.values())).parent, cfg, obj_ids)
+        est = pipeline.make_estimator(ds, dirs, cfg, obj_ids)
         out["templates_per_object"] = est.databases[obj_ids[0]].num_templates
         key = f"classical/{'float32' if name == 'fp32' else 'bf16 matching'}"
         out[key], runs[name] = time_image(est, rgb, depth, K, inst, priors, machine, reps, key, "weight-free",

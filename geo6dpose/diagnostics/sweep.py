@@ -42,9 +42,7 @@ from geo6dpose.datagen.synthetic import detections_filename
 from geo6dpose.demo import default_backbone
 from geo6dpose.errors import ConfigError
 from geo6dpose.inference.estimator import InstanceInput, fallback_kind
-from geo6dpose.inference.runner import load_estimator
 from geo6dpose.io import atomic_write, write_json
-from geo6dpose.onboarding.onboard import onboard_dataset
 from geo6dpose.paths import REPO, cache_dir, detections_path, shared_data_root, templates_cache
 from geo6dpose.paths import datasets_root as default_datasets_root  # the argument `datasets_root` shadows it
 from geo6dpose.provenance import provenance
@@ -266,10 +264,9 @@ def sweep_source(src: SweepSource, protocols, onboarding: OnboardingConfig, infe
             key = tuple(obj_ids)
             if key not in estimators:
                 t_onb = time.perf_counter()
-                tdirs = onboard_dataset(ds, obj_ids, onboarding, templates, device=inference.device, progress=progress,
-                                        log=log)
-                estimators[key] = (load_estimator(ds, next(iter(tdirs.values())).parent, inference, obj_ids)
-                                   if obj_ids else None)
+                tdirs = pipeline.onboard(ds, obj_ids, onboarding, templates=templates, device=inference.device,
+                                         progress=progress, log=log)
+                estimators[key] = pipeline.make_estimator(ds, tdirs, inference, obj_ids) if obj_ids else None
                 info["onboarding_s"] = round(info.get("onboarding_s", 0.0) + time.perf_counter() - t_onb, 1)
             est = estimators[key]
         except Exception as e:  # noqa: BLE001 - without an estimator no image of this protocol runs
