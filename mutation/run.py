@@ -10,12 +10,21 @@ from every stored result plus the explanations of surviving mutants in ``mutatio
     python mutation/run.py --files geo6dpose/inference/wae.py --max-children 1
     python mutation/run.py --report-only                     # rebuild report.md from results/
     python mutation/run.py --files F --rerun-survivors       # after new tests: re-test F's survivors only
+    python mutation/run.py --files geo6dpose/inference/ransac.py::kernels   # ransac's numba kernels only
+
+mutmut leaves decorated functions alone, so the ``@nb.njit`` kernels need their own work tree: a
+targets.toml entry with ``kernels = true`` (id ``<path>::kernels``, its own results file and report
+row) copies the file with each njit decorator turned into a comment (the kernel runs as plain
+Python, ``nb.prange`` being ``range`` outside numba) and every other function decorated with a
+no-op, so mutmut mutates the kernels and nothing else. Its tests must keep the pure-Python kernels'
+inputs small.
 
 mutmut mangles a mutant's name as ``<module>.x_<function>__mutmut_<n>`` (or ``xǁClassǁmethod``).
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import shutil
@@ -36,11 +45,68 @@ UNDECIDED = {"not checked", "suspicious", "check was interrupted by user"}
 
 
 def targets() -> list[dict]:
-    return tomllib.loads((HERE / "targets.toml").read_text())["file"]
+    """targets.toml's entries; its top-level ``deselect`` is prepended to each entry's own."""
+    conf = tomllib.loads((HERE / "targets.toml").read_text())
+    common = conf.get("deselect", [])
+    return [{**t, "deselect": common + t.get("deselect", [])} for t in conf["file"]]
 
 
-def slug(path: str) -> str:
-    return path.replace("/", "__").removesuffix(".py")
+def tid(t: dict) -> str:
+    """A targets.toml entry's id for --files: its path, plus ``::kernels`` for a kernels entry."""
+    return t["path"] + ("::kernels" if t.get("kernels") else "")
+
+
+def slug(t: dict | str) -> str:
+    if isinstance(t, str):
+        return t.replace("/", "__").removesuffix(".py")
+    return slug(t["path"]) + ("__kernels" if t.get("kernels") else "")
+
+
+def label(t: dict) -> str:
+    return f"`{t['path']}` (numba kernels)" if t.get("kernels") else f"`{t['path']}`"
+
+
+def _is_njit(d: ast.expr) -> bool:
+    f = d.func if isinstance(d, ast.Call) else d
+    name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", "")
+    return name in ("njit", "jit")
+
+
+SKIP = "_mutation_skip"
+
+
+def kernel_source(src: str) -> tuple[str, list[str]]:
+    """The source of a kernels-only mutation tree, and the kernels' names.
+
+    Each ``@nb.njit(...)`` decorator becomes a comment (the kernel runs as plain Python; mutmut
+    mutates undecorated functions) and every other function of the module, top level or method,
+    gets ``@_mutation_skip`` (a no-op: mutmut leaves decorated functions alone).
+    """
+    tree = ast.parse(src)
+    lines = src.splitlines(keepends=True)
+    kernels, inserts = [], []
+    funcs = [n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))]
+    funcs += [m for c in tree.body if isinstance(c, ast.ClassDef) for m in c.body
+              if isinstance(m, (ast.FunctionDef, ast.AsyncFunctionDef))]
+    for fn in funcs:
+        jit = [d for d in fn.decorator_list if _is_njit(d)]
+        if jit:
+            kernels.append(fn.name)
+            for d in jit:
+                for i in range(d.lineno - 1, d.end_lineno):
+                    ind = lines[i][: len(lines[i]) - len(lines[i].lstrip())]
+                    lines[i] = f"{ind}# (mutation) {lines[i].strip()}\n" if i == d.lineno - 1 else "\n"
+        else:
+            first = min([d.lineno for d in fn.decorator_list] + [fn.lineno]) - 1
+            inserts.append((first, " " * fn.col_offset + f"@{SKIP}\n"))
+    if not kernels:
+        raise SystemExit("kernels = true, but the file has no @njit function")
+    top = min(min([d.lineno for d in n.decorator_list] + [n.lineno]) for n in tree.body
+              if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))) - 1
+    inserts.append((top, f"{SKIP} = lambda f: f  # (mutation) mutmut leaves decorated functions alone\n\n\n"))
+    for i, text in sorted(inserts, key=lambda x: x[0], reverse=True):
+        lines.insert(i, text)
+    return "".join(lines), kernels
 
 
 def mutmut_block(t: dict) -> str:
@@ -85,6 +151,9 @@ def prepare(work: Path, t: dict) -> None:
     if "[tool.mutmut]" in text:
         raise SystemExit("pyproject.toml already has a [tool.mutmut] block: this script writes its own")
     (work / "pyproject.toml").write_text(text + mutmut_block(t))
+    if t.get("kernels"):
+        target = work / t["path"]
+        target.write_text(kernel_source(target.read_text())[0])
 
 
 def run_mutmut(work: Path, max_children: int, names: list[str] = ()) -> tuple[int, float]:
@@ -102,7 +171,13 @@ def run_mutmut(work: Path, max_children: int, names: list[str] = ()) -> tuple[in
     with open(work / "mutmut.log", "w") as log:
         rc = subprocess.call([sys.executable, "-m", "mutmut", "run", "--max-children", str(max_children), *names],
                              cwd=work, env=env, stdout=log, stderr=subprocess.STDOUT)
-    return rc, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    if rc != 0:
+        # e.g. "failed to collect stats": a test of the selection fails on the unmutated code, and
+        # every mutant would be recorded "not checked"; keep the previous results instead
+        tail = (work / "mutmut.log").read_text(errors="replace").replace("\r", "\n").strip().splitlines()[-8:]
+        raise SystemExit(f"mutmut exited {rc} in {work} (nothing saved):\n  " + "\n  ".join(tail))
+    return rc, wall
 
 
 def collect(work: Path, path: str) -> dict[str, str]:
@@ -134,26 +209,26 @@ def diffs(work: Path, path: str, names: list[str]) -> dict[str, str]:
 
 def run_file(t: dict, max_children: int, collect_only: bool = False) -> dict:
     path, tests = t["path"], t["tests"]
-    work = WORK / slug(path)
+    work = WORK / slug(t)
     if collect_only:  # results of an earlier (e.g. interrupted after the run) mutmut run in work/
-        prev = RESULTS / f"{slug(path)}.json"
+        prev = RESULTS / f"{slug(t)}.json"
         rc, wall = None, json.loads(prev.read_text())["wall_s"] if prev.exists() else float("nan")
     else:
         prepare(work, t)
-        print(f"mutmut: {path} against {' '.join(tests)}", flush=True)
+        print(f"mutmut: {tid(t)} against {' '.join(tests)}", flush=True)
         rc, wall = run_mutmut(work, max_children)
     status = collect(work, path)
-    out = {"path": path, "tests": tests, "deselect": t.get("deselect", []), "isolation": t.get("isolation", "fork"),
+    out = {"path": path, "kernels": bool(t.get("kernels")), "tests": tests, "deselect": t.get("deselect", []), "isolation": t.get("isolation", "fork"),
            "wall_s": round(wall, 1), "mutmut_exit": rc,
            "mutmut_version": _mutmut_version(), "status": status,
            "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED])}
-    return save(out, wall)
+    return save(t, out, wall)
 
 
-def save(out: dict, wall: float) -> dict:
+def save(t: dict, out: dict, wall: float) -> dict:
     """Write one file's results to mutation/results/ and print its killed fraction."""
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"{slug(out['path'])}.json").write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
+    (RESULTS / f"{slug(t)}.json").write_text(json.dumps(out, indent=1, ensure_ascii=False) + "\n")
     n, k = len(out["status"]), sum(s in KILLED for s in out["status"].values())
     print(f"  {k}/{n} killed ({100 * k / max(n, 1):.1f} %) in {wall:.0f} s", flush=True)
     return out
@@ -163,32 +238,43 @@ def rerun_survivors(t: dict, max_children: int) -> dict:
     """Re-test only the last run's survivors (and undecided) against the current tests.
 
     Adding tests cannot revive a killed mutant, so the other verdicts stand. The tests and the
-    test selection of ``work/`` are refreshed from the repo first; mutmut's named run resets the
-    verdicts it was not asked about, so they are restored from the previous results afterwards.
+    test selection of ``work/`` are refreshed from the repo first (or ``work/`` is built afresh
+    when it is gone, e.g. on another machine); mutmut's named run resets the verdicts it was not
+    asked about, so they are restored from the previous results afterwards. mutmut numbers the
+    mutants of each function in order, so a changed function renames them: each re-run mutant's
+    diff must be the stored one, else nothing is saved (run the whole file instead).
     """
     path, tests = t["path"], t["tests"]
-    work = WORK / slug(path)
-    prev_file = RESULTS / f"{slug(path)}.json"
-    if not prev_file.exists() or not (work / "mutants").is_dir():
-        raise SystemExit(f"{path}: no earlier run to re-check (run it first without --rerun-survivors)")
+    work = WORK / slug(t)
+    prev_file = RESULTS / f"{slug(t)}.json"
+    if not prev_file.exists():
+        raise SystemExit(f"{tid(t)}: no earlier run to re-check (run it first without --rerun-survivors)")
     prev = json.loads(prev_file.read_text())
     names = [k for k, s in prev["status"].items() if s not in KILLED]
-    for dst in (work / "tests", work / "mutants" / "tests"):
-        copy_tests(dst)
-    block = mutmut_block(t)
-    for pp in (work / "pyproject.toml", work / "mutants" / "pyproject.toml"):
-        if pp.exists():
-            text = pp.read_text()
-            pp.write_text(text[:text.index("\n[tool.mutmut]")] + block)
-    print(f"mutmut: re-checking {len(names)} survivors of {path}", flush=True)
+    if (work / "mutants").is_dir():
+        for dst in (work / "tests", work / "mutants" / "tests"):
+            copy_tests(dst)
+        block = mutmut_block(t)
+        for pp in (work / "pyproject.toml", work / "mutants" / "pyproject.toml"):
+            if pp.exists():
+                text = pp.read_text()
+                pp.write_text(text[:text.index("\n[tool.mutmut]")] + block)
+    else:
+        prepare(work, t)
+    print(f"mutmut: re-checking {len(names)} survivors of {tid(t)}", flush=True)
     rc, wall = run_mutmut(work, max_children, names)
+    now = diffs(work, path, names)
+    moved = [k for k in names if now.get(k) != prev["survivor_diffs"].get(k)]
+    if moved:
+        raise SystemExit(f"{tid(t)}: {len(moved)} survivors are other mutants now (the file changed), e.g. "
+                         f"{moved[0]}: run the whole file; nothing saved")
     status = dict(prev["status"])
     status.update({k: v for k, v in collect(work, path).items() if k in names})
     out = {**prev, "tests": tests, "deselect": t.get("deselect", []), "mutmut_exit": rc, "status": status,
-           "survivor_diffs": diffs(work, path, [k for k, s in status.items() if s not in KILLED]),
+           "survivor_diffs": {k: now[k] for k, s in status.items() if s not in KILLED},
            "note": (prev.get("note", "") + "; " if prev.get("note") else "")
            + f"{len(names)} survivors re-checked against the current tests in {wall:.0f} s"}
-    return save(out, wall)
+    return save(t, out, wall)
 
 
 def _mutmut_version() -> str:
@@ -202,10 +288,11 @@ def report() -> str:
     for f in sorted(HERE.glob("notes*.toml")):  # notes.toml, plus one notes_<file>.toml per target
         notes.update(tomllib.loads(f.read_text()).get("mutant", {}))
     rows, details = [], []
+    common = tomllib.loads((HERE / "targets.toml").read_text()).get("deselect", [])
     for t in targets():
-        f = RESULTS / f"{slug(t['path'])}.json"
+        f = RESULTS / f"{slug(t)}.json"
         if not f.exists():
-            rows.append(f"| `{t['path']}` | not run | | | | | | | | {' '.join(t['tests'])} | |")
+            rows.append(f"| {label(t)} | not run | | | | | | | | {' '.join(t['tests'])} | |")
             continue
         r = json.loads(f.read_text())
         st = r["status"]
@@ -215,13 +302,13 @@ def report() -> str:
         surv = [k for k, s in st.items() if s not in KILLED and s not in UNDECIDED]
         explained = [k for k in surv if k in notes]
         timeouts = sum(s == "timeout" for s in st.values())
-        rows.append(f"| `{r['path']}` | {n} | {killed} ({timeouts} by timeout) | {len(surv)} | {len(explained)} | "
+        rows.append(f"| {label(t)} | {n} | {killed} ({timeouts} by timeout) | {len(surv)} | {len(explained)} | "
                     f"{len(undecided)} | {100 * killed / max(n, 1):.1f} % | "
                     f"{100 * (killed + len(explained)) / max(n, 1):.1f} % | {r['wall_s']:.0f} s | "
-                    f"{' '.join(r['tests'])}{''.join(' (not ' + d + ')' for d in r.get('deselect', []))} | "
+                    f"{' '.join(r['tests'])}{''.join(' (not ' + d + ')' for d in r.get('deselect', []) if d not in common)} | "
                     f"{r.get('note', '')} |")
         if surv:
-            details.append(f"\n### `{r['path']}`: {len(surv)} surviving\n")
+            details.append(f"\n### {label(t)}: {len(surv)} surviving\n")
             for k in surv:
                 why = notes.get(k, "**not explained yet**")
                 details.append(f"- `{k}` ({st[k]}): {why}\n\n  ```diff\n" +
@@ -232,9 +319,39 @@ def report() -> str:
         "Generated by `make mutation` (`python mutation/run.py`, mutmut "
         f"{_mutmut_version()}); each file is mutated alone and run against only its fast tests "
         "(`mutation/targets.toml`). *killed* counts mutants a test failed on, timed out on or "
-        "crashed on; *explained* are survivors shown (`mutation/notes.toml`) to be equivalent to "
-        "the original or out of the tests' reach by design. mutmut does not mutate decorated "
-        "functions, so the numba kernels (`@nb.njit`) are not in these counts.", "",
+        "crashed on; *explained* are survivors shown (`mutation/notes*.toml`) to be equivalent to "
+        "the original or out of the tests' reach by design." + (
+            " Every row's tests run without " + ", ".join(f"`{d}`" for d in common)
+            + " (targets.toml's top-level `deselect`: they fail on the unmutated code)." if common else ""), "",
+        "mutmut does not mutate decorated functions, so the numba kernels (`@nb.njit`) have rows of "
+        "their own, *(numba kernels)*: a separate work tree where each njit decorator is dropped "
+        "(the kernel runs as plain Python, `nb.prange` is `range`) and every other function of the "
+        "file carries a no-op decorator, so only the kernels are mutated; their tests keep the "
+        "inputs small enough for pure-Python kernels. A kernel mutant is judged by what the Python "
+        "kernel computes: numba's own semantics (fastmath reassociation in `_score`, integer "
+        "widening, no bounds checks) are not what was mutated.", "",
+        "**Never mutated**, in any row, so these counts say nothing about them: module-level "
+        "statements, constants included; `@property` methods and every other decorated non-kernel "
+        "function (mutmut skips decorated functions but `@staticmethod`/`@classmethod`); default "
+        "argument values that are not a plain name, number or string (mutmut leaves them so that a "
+        "mutant cannot fail at import); dataclass field defaults (class bodies are not mutated); "
+        "type annotations; decorators and their arguments (e.g. `cache=True`, `parallel=True`, "
+        "`fastmath=True`). What covers them instead:", "",
+        "- pinned against their sources by `tests/test_published_constants.py` (bop_toolkit's "
+        "`eval_bop19_pose.py` / `eval_calc_errors.py` as quoted in GUIDE.md, the paper's design "
+        "choices, the docstrings of project choices): metrics.py `VSD_TAUS`, `VSD_THRESHOLDS`, "
+        "`MSSD_THRESHOLDS`, `MSPD_THRESHOLDS`, `MSPD_REFERENCE_WIDTH`, `MAX_SYM_DISC_STEP`, "
+        "`VSD_DELTA_DEFAULT` (and `DatasetSpec.vsd_delta`, ITODD 5 mm), ransac.py "
+        "`_MIN_AREA_FRACTION`, `_REFIT_ROUNDS`, crop.py `PATCH_DEPTH_SAMPLES`, "
+        "`PATCH_DEPTH_SPAN`, and the config defaults of the paper (alpha 25, delta 60, N_V 396, "
+        "PCA 256, 420 px, gamma 0.3, top-k 15, tau 0.05 d, 6 inliers, 20 scene points);", "",
+        "- by behaviour tests only, no pin (tuning, memory or numeric guards without an outside "
+        "source): matching.py `_BLOCK_BYTES`, `_LAYOUT_CACHE_SIZE`; metrics.py `_CHUNK_ELEMENTS`, "
+        "`RENDER_MAX_COORD_MM`, `RIGID_ATOL`; wae.py `_CDIST_CHUNK`; crop.py `BOX_FRACTION`, "
+        "`MIN_FOCAL_FRACTION`; the string constants of scoring.py (`METRICS`, the score file "
+        "names: tests/test_scoring_contract.py reads them back); scoring.py's two `@property` "
+        "`average_recall` (MetricRecalls, EvaluationResult), checked against published recalls "
+        "by tests/test_scoring.py.", "",
         "| file | mutants | killed | survived | explained | undecided | killed % | killed + explained % | wall | tests | note |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -245,7 +362,7 @@ def report() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--files", nargs="*", default=None, help="paths from targets.toml (default: all)")
+    ap.add_argument("--files", nargs="*", default=None, help="paths from targets.toml, <path>::kernels for a kernels entry (default: all)")
     ap.add_argument("--max-children", type=int, default=2)
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--collect-only", action="store_true", help="re-read the results of the last run in .cache/mutation")
@@ -253,8 +370,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="re-test only the last run's survivors against the current tests (after adding tests)")
     a = ap.parse_args(argv)
     if not a.report_only:
-        chosen = [t for t in targets() if a.files is None or t["path"] in a.files]
-        unknown = set(a.files or ()) - {t["path"] for t in chosen}
+        chosen = [t for t in targets() if a.files is None or tid(t) in a.files]
+        unknown = set(a.files or ()) - {tid(t) for t in chosen}
         if unknown:
             raise SystemExit(f"not in mutation/targets.toml: {sorted(unknown)}")
         for t in chosen:

@@ -3,6 +3,7 @@ formulas and boundary values the module tests left open. Grouped by the module t
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import numpy as np
@@ -41,7 +42,8 @@ def test_num_directions_bounds(alpha, count):
 
 @pytest.mark.parametrize("alpha", [0, -1, 180.5, 181])
 def test_num_directions_rejects_out_of_range(alpha):
-    with pytest.raises(ConfigError, match=r"alpha_deg must be in \(0, 180\], got"):
+    """Outside (0, 180] the message names the valid range and echoes the value."""
+    with pytest.raises(ConfigError, match=r"alpha_deg must be a number of degrees in \(0, 180\], got " + re.escape(repr(alpha)) + "$"):
         V.num_directions(alpha)
 
 
@@ -50,9 +52,17 @@ def test_num_inplane_small_and_large_steps(delta, count):
     assert V.num_inplane(delta) == count
 
 
-@pytest.mark.parametrize("delta", [0, 0.0, -60, 7, 200])
+@pytest.mark.parametrize("delta", [0, 0.0, -60])
+def test_num_inplane_rejects_steps_outside_the_range(delta):
+    """A step <= 0 fails the range check (before the divisibility one): the message names the range."""
+    with pytest.raises(ConfigError, match=r"delta_deg must be a number of degrees in \(0, 360\], got " + re.escape(repr(delta)) + "$"):
+        V.num_inplane(delta)
+
+
+@pytest.mark.parametrize("delta", [7, 200])
 def test_num_inplane_rejects_steps_that_do_not_divide_360(delta):
-    with pytest.raises(ConfigError, match="delta_deg must divide 360, got"):
+    """An in-range step that does not divide 360 gets the divisibility message."""
+    with pytest.raises(ConfigError, match="delta_deg must divide 360, got " + re.escape(repr(delta)) + "$"):
         V.num_inplane(delta)
 
 

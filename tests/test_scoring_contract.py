@@ -535,7 +535,11 @@ def test_write_scores_without_vsd_has_no_overall_average(tmp_path):
         "obj_id,targets,ar_mssd,ar_mspd\n3,1,1.0,1.0\n7,3,0.25,0.25\n")
 
 
-def test_run_evaluation_parses_names_and_writes_next_to_the_results(tmp_path, results, monkeypatch):
+def test_wiring_run_evaluation_matches_evaluate(tmp_path, results, monkeypatch):
+    """A wiring test, not an oracle: run_evaluation's scores are compared with ``evaluate``'s (the
+    implementation with itself), so it checks the plumbing -- names parsed from the result file,
+    explicit dataset / split, targets file, score files next to the results, the defaults handed
+    on -- while the numbers themselves are pinned by the hand-computed tests above."""
     root = tmp_path / "bop"
     write_tiny(root)
     rows = ["scene_id,im_id,obj_id,score,R,t,time"] + [
@@ -598,3 +602,20 @@ def test_average_time_per_image_edge_cases():
     assert S.average_time_per_image(t([1, 2], [0, 0], [0.5, np.inf])) == -1.0
     # the same image id in two scenes is two images
     assert S.average_time_per_image(t([1, 2], [5, 5], [0.25, 0.75])) == 0.5
+
+
+def test_average_time_per_image_keeps_images_of_large_ids_apart():
+    """Image ids are not bounded by BOP's (< 2^20): scenes 0 and 1 with image 2^22 are two images.
+    (A float key scene / 2^32 + im would merge them: 2^-32 is below half an ulp of 2^22.)"""
+    rows = [(s, 2**22, 1, 1.0, (0.0, 0.0, 1.0), x) for s, x in ((0, 1.0), (1, 3.0))]
+    assert S.average_time_per_image(table(rows)) == 2.0
+    assert S.average_time_per_image(table(rows + [(1, 2**22, 2, 0.5, (0.0, 0.0, 1.0), 7.0)])) == 2.0
+
+
+def test_average_time_per_image_keeps_images_of_large_scene_ids_apart():
+    """The int64 key scene * 2^32 + im is exact for scene ids up to 2^31 - 1: images 0 and 1 of
+    scene 2^21 (key 2^53 + im) and of scene 2^30 are four images. (A float64 key would merge
+    2^53 and 2^53 + 1: float64 has 53 mantissa bits.)"""
+    rows = [(s, i, 1, 1.0, (0.0, 0.0, 1.0), x)
+            for s, i, x in ((2**21, 0, 1.0), (2**21, 1, 3.0), (2**30, 0, 5.0), (2**30, 1, 7.0))]
+    assert S.average_time_per_image(table(rows)) == 4.0

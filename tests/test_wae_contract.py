@@ -98,12 +98,31 @@ def test_reference_case_is_informative():
 def test_float32_hypotheses_give_a_float32_wae_on_cpu():
     """Docstring: torch input -> torch output on the input's device and dtype."""
     args = _case()
-    T32 = args[0].astype(np.float32)
-    ref = _wae_reference(T32, *args[1:])
+    # every array is used in T's dtype: the reference sees the float32-rounded inputs (in float64)
+    ref = _wae_reference(*(np.asarray(a, np.float32).astype(np.float64) if a.dtype == np.float64 else a
+                           for a in args))
     got = weighted_alignment_error(*_torch(args, torch.float32))
     assert got.dtype == torch.float32 and got.device.type == "cpu"
     np.testing.assert_allclose(got.numpy(), ref, rtol=2e-5)
     assert got[3] == float("inf")
+
+
+def test_float32_hypotheses_use_a_float64_scene_in_float32():
+    """Torch input is computed in T's dtype: with float32 hypotheses a float64 scene cloud gives
+    bit for bit the WAE of that cloud rounded to float32 first. (Rounding the cloud moves the
+    WAE by ~5e-7 relative here, several float32 ulps, checked on the reference; no rtol separates
+    the two, float32 arithmetic errs by as much.)"""
+    args = _case()
+    t = _torch(args, torch.float32)
+    assert t[3].dtype == torch.float64
+    got = weighted_alignment_error(*t)
+    rounded = weighted_alignment_error(*t[:3], t[3].float(), *t[4:])
+    assert got.dtype == torch.float32
+    assert torch.equal(got, rounded)
+    T32 = args[0].astype(np.float32)
+    exact = _wae_reference(T32, *args[1:])
+    scene32 = _wae_reference(T32, *args[1:3], args[3].astype(np.float32).astype(np.float64), *args[4:])
+    assert np.abs(scene32[:3] / exact[:3] - 1).max() > 4 * np.finfo(np.float32).eps
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
