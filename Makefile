@@ -70,7 +70,7 @@ weights:
 	$(PY) -m data_scripts.fetch --weights $(BACKBONE) $(if $(DRY_RUN),--dry-run,)
 
 tables:
-	$(PY) -m geo6dpose tables --out results $(if $(DRY_RUN),--dry-run,) $(if $(SERIAL),--serial,) \
+	$(PY) -m geo6dpose tables --out results $(if $(TABLES),--tables $(TABLES),) $(if $(DRY_RUN),--dry-run,) $(if $(SERIAL),--serial,) \
 		$(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS),) $(if $(filter-out cpu,$(DEVICE)),--device $(DEVICE),)
 
 book:

@@ -11,8 +11,8 @@ token authentication. Then, through the command line, as a user would:
   no retries, long before Ray's own retry window (20 s) would have ended;
 * docs/cluster.md's Slurm script as written there, with stand-in ``scontrol`` / ``srun`` /
   ``hostname`` that run its steps here: a one-node "allocation" (this machine), the token made and
-  exported by the script, the head's ``ray start`` and the whole grid by ``make tables``, whose
-  Table 6 is the serial one but for the time. (Its worker line cannot run here: Ray refuses a second
+  exported by the script, the head's ``ray start`` and ``make tables`` (``TABLES=6`` from the
+  environment, to keep the test short), whose Table 6 is the serial one but for the time. (Its worker line cannot run here: Ray refuses a second
   node while multi-node support is off, which is what keeps every Ray process on the loopback; the
   test checks that the worker steps get the token through the environment the script exports.)
 
@@ -256,6 +256,7 @@ def test_ray_cluster_slurm_script_of_the_docs(serial, tmp_path):
     env = _env(home, ray_tmp, tmp_path, PATH=f"{bin_}:{os.environ['PATH']}", SLURM_SUBMIT_DIR=str(submit),
                SLURM_JOB_NODELIST="localhost", SLURM_CPUS_PER_TASK="2", SLURM_GPUS_PER_TASK="0",
                GEO6D_CACHE=str(tmp_path / "cache"), DEVICE="cpu", RAY_PORT=str(port), RAY_START_WAIT_S="15",
+               TABLES="6",  # make reads it from the environment: the script's `make tables` runs Table 6 only
                RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0")  # every Ray process on the loopback
     log = tmp_path / "slurm.out"
     t0 = time.perf_counter()
@@ -280,8 +281,8 @@ def test_ray_cluster_slurm_script_of_the_docs(serial, tmp_path):
     # the driver (make tables) found the token the script exported
     assert (f"Ray: connected to the Ray cluster at 127.0.0.1:{port} with token authentication (token from "
             f"RAY_AUTH_TOKEN) in ") in out and "(2 CPUs, 0 GPUs" in out, out[-5000:]
-    _assert_same_grid_but_time(submit / "results", serial, only_table6=False)  # make tables runs them all
-    print(f"\n[ray cluster] docs/cluster.md's Slurm script (1 node, all tables, waits 2 x 15 s): {wall:.1f} s")
+    _assert_same_grid_but_time(submit / "results", serial)
+    print(f"\n[ray cluster] docs/cluster.md's Slurm script (1 node, Table 6, waits 2 x 15 s): {wall:.1f} s")
 
 
 def test_ray_cluster_grid_with_token_matches_serial(head, serial, tmp_path):
