@@ -293,8 +293,9 @@ _GLUE_USE = re.compile(r"\{glue:figure\}\s+(\S+)|\{glue:text\}`([^`:]+)")
 
 
 def test_table_pages_use_the_helper_and_its_glue_keys():
-    """Pages 05-10 build their chart and table with the one helper (no copied code), and every
-    glue key their directives show is one the helper glues (an unknown key fails the -W build)."""
+    """Pages 05-10 build their chart and table with the one helper (no copied code), show every
+    key the helper glues, and every other glue key their directives show is glued on the page
+    itself (a lesson's own numbers; an unknown key fails the -W build)."""
     from geo6dpose.report import book_helpers
 
     pages = {p.stem: p.read_text() for p in NOTEBOOKS}
@@ -303,5 +304,7 @@ def test_table_pages_use_the_helper_and_its_glue_keys():
     for stem, txt in table_pages.items():
         t = re.search(r"book_helpers\.glue_paper_vs_ours\(\"(\d)\"", txt).group(1)
         used = {a or b for a, b in _GLUE_USE.findall(txt)}
-        assert used == set(book_helpers.glue_keys(t).values()), stem
+        helper = set(book_helpers.glue_keys(t).values())
+        own = set(re.findall(r"\bglue\(\s*[\"']([^\"']+)[\"']", txt))
+        assert helper <= used and used - helper <= own, (stem, sorted(used - helper - own))
         assert "def backbone_used" not in txt and "tables.table_rows(" not in txt and "plt.barh(" not in txt, stem
