@@ -74,3 +74,17 @@ def test_read_per_object(tmp_path):
     p = tmp_path / "per_object_recalls.csv"
     p.write_text("obj_id,targets,ar_vsd,ar_mssd,ar_mspd,ar\n5,2,0.1,0.2,0.3,0.2\n")
     assert L.read_per_object(p) == {5: {"targets": 2.0, "ar_vsd": 0.1, "ar_mssd": 0.2, "ar_mspd": 0.3, "ar": 0.2}}
+
+
+def test_harder_detections_add_seeded_false_positives_and_keep_the_true_ones():
+    from geo6dpose.bop.detections import Detection
+
+    m = np.zeros((40, 60), bool)
+    m[10:20, 10:20] = True
+    dets = [Detection(1, 1, 3, 0.9, np.array([10, 10, 10, 10.0]), m, 0.0)]
+    hard = L.harder_detections(dets, (40, 60), [3, 4], fp_per_image=2, seed=1)
+    assert len(hard) == 3 and (hard[0].mask == m).all() and 0.05 <= hard[0].score <= 1
+    assert all(d.obj_id in (3, 4) and d.mask.any() for d in hard[1:])
+    again = L.harder_detections(dets, (40, 60), [3, 4], fp_per_image=2, seed=1)
+    assert [d.score for d in again] == [d.score for d in hard]
+    assert {k: len(v) for k, v in L.by_image(hard, [(1, 1), (1, 2)]).items()} == {(1, 1): 3, (1, 2): 0}

@@ -289,3 +289,37 @@ def instance_records(ds, estimator, priors: dict, info: dict, estimates) -> list
                          "pose rot err (deg)": te.pose_deg, "MSSD (mm)": mssd, "MSPD (px)": mspd,
                          "diameter (mm)": info_o.diameter})
     return rows
+
+
+def harder_detections(detections, shape: tuple[int, int], obj_ids, *, fp_per_image: int = 3,
+                      fp_score: tuple[float, float] = (0.3, 0.9), score_jitter: float = 0.25, seed: int = 0):
+    """A harder simulated CNOS: ``detections`` (:class:`geo6dpose.bop.detections.Detection`) with each
+    score moved by ``N(0, score_jitter)`` (clipped to [0.05, 1]) and ``fp_per_image`` extra false
+    positives per image -- an ellipse blob (10-50 px half-axes) at a random place, a random object of
+    ``obj_ids``, score ``U(fp_score)``. ``shape``: (H, W) of the images. Seeded; returns a new list."""
+    import cv2
+    from dataclasses import replace
+
+    from geo6dpose.bop.detections import Detection
+
+    rng = np.random.default_rng(seed)
+    H, W = shape
+    out = [replace(d, score=float(np.clip(d.score + rng.normal(0, score_jitter), 0.05, 1.0))) for d in detections]
+    for scene_id, im_id in sorted({(d.scene_id, d.im_id) for d in detections}):
+        for _ in range(fp_per_image):
+            blob = np.zeros((H, W), np.uint8)
+            axes = tuple(int(a) for a in rng.uniform(10, 50, 2))
+            cv2.ellipse(blob, (int(rng.integers(W)), int(rng.integers(H))), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+            m = blob > 0
+            ys, xs = np.nonzero(m)
+            box = np.array([xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], float)
+            out.append(Detection(scene_id, im_id, int(rng.choice(list(obj_ids))), float(rng.uniform(*fp_score)), box, m, 0.0))
+    return out
+
+
+def by_image(priors, images) -> dict:
+    """``{(scene_id, im_id): [prior]}`` of a flat list of priors, every image of ``images`` present."""
+    out = {k: [] for k in images}
+    for p in priors:
+        out.setdefault((p.scene_id, p.im_id), []).append(p)
+    return out
