@@ -289,6 +289,9 @@ def test_every_figure_caption_names_its_backbone_and_data(path):
     assert bad == []
 
 
+# Table pages that do not show the helper's interpretation sentence yet (owned by another
+# engineer, who picks it up; remove a page from here once it shows ``table{N}-why``).
+_WHY_PENDING = {"05_table1_main_results", "06_table2_priors"}
 _GLUE_USE = re.compile(r"\{glue:figure\}\s+(\S+)|\{glue:text\}`([^`:]+)")
 
 
@@ -303,5 +306,75 @@ def test_table_pages_use_the_helper_and_its_glue_keys():
     for stem, txt in table_pages.items():
         t = re.search(r"book_helpers\.glue_paper_vs_ours\(\"(\d)\"", txt).group(1)
         used = {a or b for a, b in _GLUE_USE.findall(txt)}
-        assert used == set(book_helpers.glue_keys(t).values()), stem
+        keys = book_helpers.glue_keys(t)
+        helper_used = {k for k in used if k == keys["table"] or k.startswith(keys["table"] + "-")}
+        assert helper_used <= set(keys.values()), (stem, helper_used - set(keys.values()))  # no unknown key
+        required = {keys["chart"], keys["table"], keys["caption"]}
+        if stem not in _WHY_PENDING:
+            required |= {keys["why"]}  # the computed paper-vs-ours interpretation is shown
+        assert required <= used, (stem, required - used)
         assert "def backbone_used" not in txt and "tables.table_rows(" not in txt and "plt.barh(" not in txt, stem
+
+
+# ---- the table pages' data phrase and interpretation (issue 27, parts 2 and 3) ---------------
+
+def _table6_tiny_records(ar: float, n: int = 14):
+    specs = grid.with_weight_free_standins(grid.table_specs("6", [grid.LMO_RGB], "tiny"), lambda b: b == grid.CLASSICAL)
+    return [grid.RunRecord(s, "done", {"bop19_average_recall": ar}, 0.2, 15, None, n) if s.backbone == grid.CLASSICAL
+            else grid.RunRecord(s, "not run: dinov2_vitb14 weights absent") for s in specs]
+
+
+def _rendered_depth_sources():
+    from types import SimpleNamespace
+
+    return {grid.LMO_RGB: SimpleNamespace(name="lmo", label="LM-O real RGB, rendered depth: 15 images, tiny selection")}
+
+
+def test_data_phrase_names_the_selection_object_targets_and_masks():
+    from geo6dpose.report import book_helpers
+
+    text = book_helpers.data_phrase(_table6_tiny_records(0.7), _rendered_depth_sources())
+    assert "rendered depth" in text and "15 images" in text and "object 9 only" in text
+    assert "14 BOP'19 targets" in text and "GT masks" in text
+    assert label_problems(text, CLASSICAL_ONLY) == []
+
+
+def test_interpretation_says_why_ours_exceeds_the_paper():
+    """Table 6's classical bars (~72 AR) against the paper's DINOv2-B 53-55: the sentence must name
+    GT masks, GT-rendered depth and the few targets as the reasons, and the backbone as a handicap."""
+    from geo6dpose.report import book_helpers
+
+    text = book_helpers.interpretation("6", _table6_tiny_records(0.72), _rendered_depth_sources())
+    assert "higher because our runs are easier" in text and "GT masks" in text and "rendered from the GT poses" in text
+    assert "14 targets" in text and "1445 on LM-O" in text and "classical" in text
+    assert label_problems(text, CLASSICAL_ONLY) == []
+    short = book_helpers.interpretation("6", _table6_tiny_records(0.30), _rendered_depth_sources())
+    assert "not higher because of" in short and short.index("classical") < short.index("GT masks")
+    assert "No row ran here" in book_helpers.interpretation("6", [r for r in _table6_tiny_records(0.5)
+                                                                    if r.status != "done"], {})
+
+
+@pytest.mark.parametrize("stem", ["08_table4_templates", "09_table5_topk", "10_table6_selection"])
+def test_ablation_pages_say_what_their_runs_use(stem):
+    """The tiny ablations run on the real-RGB selection with depth rendered from the GT poses
+    (grid.LMO_RGB, datagen.sources.TINY_LMO_RGB_SELECTION), not on "the real LM-O image"."""
+    text = (ROOT / "notebooks" / f"{stem}.md").read_text()
+    intro = text.split("```{code-cell}")[0]
+    assert "real LM-O image" not in intro and "rendered from the GT poses" in intro
+    assert re.search(r"\{glue:text\}`table\d-data`", intro) and re.search(r"\{glue:text\}`table\d-why`", intro)
+
+
+def test_refinement_page_caveats_icp_on_rendered_depth():
+    text = (ROOT / "notebooks" / "13_refinement.md").read_text()
+    assert "rendered from the GT model at the GT pose" in text and "most optimistic case for ICP" in text
+
+
+def test_fallback_is_described_as_the_code_places_it():
+    """Page 04 and page 17 describe the fallback as ``Geo6DPoseEstimator._fallback`` does it: the
+    best template's rotation, the model centre at the crop's centre range on the ray through the
+    mask box centre -- not "at the median depth, centred in the mask"."""
+    p04 = " ".join((ROOT / "notebooks" / "04_pose_hypotheses_wae.md").read_text().split())
+    p17 = " ".join((ROOT / "notebooks" / "17_choices.md").read_text().split())
+    assert "ray through the centre of the mask's box" in p04 and "crop's centre range" in p04
+    assert "ray through the mask box centre" in p17
+    assert "at the instance's median depth, centred" not in p04

@@ -6,8 +6,9 @@ paper's AR; blue: ours), the table (``tables.table_rows`` plus each run's data a
 actually used) and the caption (``tables.table_caption``: what the runs used, then the paper's
 setup), so every label on a table page comes from the same honest-label rules
 (:mod:`geo6dpose.report.labels`). :func:`glue_paper_vs_ours` is what a page's one (hidden) cell
-calls: it prints the setup lines, glues the three for the page's ``{glue:figure}`` directives
-(keys :func:`glue_keys`) and returns the table.
+calls: it prints the setup lines, glues the three for the page's ``{glue:figure}`` directives, the
+runs' data in words (:func:`data_phrase`) and one sentence on why our AR differs from the paper's
+(:func:`interpretation`), keys :func:`glue_keys`, and returns the table.
 """
 from __future__ import annotations
 
@@ -72,8 +73,111 @@ def paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict, subs
 
 
 def glue_keys(table: str) -> dict[str, str]:
-    """The glue keys of a table page: ``{"chart": "table6-chart", "table": "table6", "caption": "table6-caption"}``."""
-    return {"chart": f"table{table}-chart", "table": f"table{table}", "caption": f"table{table}-caption"}
+    """The glue keys of a table page: ``{"chart": "table6-chart", "table": "table6", "caption":
+    "table6-caption", "data": "table6-data", "why": "table6-why"}``."""
+    return {"chart": f"table{table}-chart", "table": f"table{table}", "caption": f"table{table}-caption",
+            "data": f"table{table}-data", "why": f"table{table}-why"}
+
+
+def _source(record: grid.RunRecord, sources: dict):
+    return sources.get(record.spec.dataset)
+
+
+def _rendered_depth(record: grid.RunRecord, sources: dict) -> bool:
+    """Whether the run's depth was rendered from the GT poses (LM-O *real RGB, rendered depth*)."""
+    src = _source(record, sources)
+    return src is not None and "rendered depth" in src.label
+
+
+def data_phrase(records: list[grid.RunRecord], sources: dict) -> str:
+    """What the table's runs ran on, in words, from the records: per dataset its source label, the
+    objects the runs were restricted to, how many BOP'19 targets were scored and the masks.
+    E.g. ``"LM-O real RGB, rendered depth: 15 images, tiny selection (not LM-O's RGB-D), object 9
+    only (14 BOP'19 targets scored), GT masks"``."""
+    from geo6dpose.report import labels
+
+    parts = []
+    for d in dict.fromkeys(r.spec.dataset for r in records):
+        recs = [r for r in records if r.spec.dataset == d]
+        done = [r for r in recs if r.status == "done"] or recs
+        src = sources.get(d)
+        objs = sorted({o for r in done for o in (r.spec.objects or ())})
+        text = src.label if src is not None else d
+        if objs:
+            text += f", object{'s' if len(objs) > 1 else ''} {', '.join(map(str, objs))} only"
+        n = max((r.n_instances for r in done if r.status == "done"), default=0)
+        if n:
+            text += f" ({n} BOP'19 targets scored)"
+        protos = ", ".join(labels.PROTOCOL_TITLES.get(p, p) for p in dict.fromkeys(r.spec.protocol for r in done))
+        parts.append(f"{text}, {protos}")
+    return "; ".join(parts) if parts else "no data"
+
+
+def _paper_ar(record: grid.RunRecord, records: list[grid.RunRecord]) -> float | None:
+    """The paper's AR for ``record``'s row: its own, or, for a weight-free stand-in, that of the
+    DINO row it stands in for (same table and dataset)."""
+    from geo6dpose.report import labels
+
+    if record.spec.paper_ar is not None:
+        return record.spec.paper_ar
+    for r in records:
+        if (r.spec.backbone != record.spec.backbone and r.spec.dataset == record.spec.dataset
+                and labels.standin_row(r.spec.row, r.spec.backbone, record.spec.backbone) == record.spec.row):
+            return r.spec.paper_ar
+    return None
+
+
+def interpretation(table: str, records: list[grid.RunRecord], sources: dict) -> str:
+    """One sentence, computed from the records, on why our AR can exceed or fall short of the
+    paper's: the masks (GT vs the paper's CNOS detections), the depth (rendered from the GT poses
+    vs measured), how many targets the AR averages over, and the backbone (the weight-free
+    classical stand-in vs the paper's DINO models). Only the factors the records show are named."""
+    from geo6dpose.bop.dataset import DATASET_SPECS
+    from geo6dpose.features.backbones import CLASSICAL
+
+    paper_of = {id(r): _paper_ar(r, records) for r in records}
+    pairs = [r for r in records if r.status == "done" and r.ar is not None and paper_of[id(r)] is not None]
+    if not pairs:
+        return ("No row ran here with an AR the paper also reports, so this page compares no bar of ours "
+                "with one of the paper's.")
+    ours = sum(r.ar for r in pairs) / len(pairs)
+    theirs = sum(paper_of[id(r)] for r in pairs) / len(pairs)
+    easier, harder = [], []
+    # the paper's masks for a row: Table 2's rows name their protocol; every other table is CNOS-tgt
+    if any(r.spec.protocol == "gt" for r in pairs) and table != "2":
+        easier.append("GT masks instead of the paper's CNOS detections")
+    if any(_rendered_depth(r, sources) for r in pairs):
+        easier.append("depth rendered from the GT poses (the annotated objects only) instead of measured depth")
+    if any(r.spec.backbone == CLASSICAL for r in pairs):
+        harder.append("the weight-free classical backbone (SIFT + colour) standing in for the paper's DINO features")
+    n = sorted({r.n_instances for r in pairs if r.n_instances})
+    bop = {}
+    for r in pairs:
+        src = _source(r, sources)
+        name = src.name if src is not None else r.spec.dataset
+        if name in DATASET_SPECS and DATASET_SPECS[name].bop19_targets:
+            bop[DATASET_SPECS[name].title] = DATASET_SPECS[name].bop19_targets[1]
+    noise = ""
+    if n:
+        count = f"{n[0]}" if len(n) == 1 else f"{n[0]}-{n[-1]}"
+        paper_n = " and ".join(f"{v} on {k}" for k, v in bop.items())
+        noise = (f"; and each of our ARs averages over {count} targets" + (f", the paper's over {paper_n}"
+                 if paper_n else "") + f", so one instance moves ours by up to {100 / n[0]:.0f} points")
+    rows = f"{len(pairs)} row{'s' if len(pairs) != 1 else ''}"
+    lead = (f"Over the {rows} with a paper value (a stand-in row compared with the row it stands in for), "
+            f"our AR averages {ours:.1f} against the paper's {theirs:.1f}. ")
+    if ours > theirs:
+        if easier:
+            why = (f"Ours is higher because our runs are easier -- {', and '.join(easier)}"
+                   + (f" -- which outweighs {' and '.join(harder)}" if harder else ""))
+        else:
+            why = ("Ours is higher although nothing in our setup makes the runs easier"
+                   + (f", despite {' and '.join(harder)}" if harder else ""))
+    else:
+        why = ((f"Ours is not higher because of {' and '.join(harder)}" if harder else
+                "Ours is not higher, with no difference of setup to explain it")
+               + (f", despite {', and '.join(easier)}" if easier else ""))
+    return lead + why + noise + "."
 
 
 def setup_lines(records: list[grid.RunRecord], sources: dict, subset: str) -> list[str]:
@@ -107,4 +211,6 @@ def glue_paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict,
     plt.close(fig)  # shown once, by the page's {glue:figure}, not again as this cell's output
     glue(keys["table"], df, display=False)
     glue(keys["caption"], caption, display=False)
+    glue(keys["data"], data_phrase(records, sources), display=False)
+    glue(keys["why"], interpretation(table, records, sources), display=False)
     return df
