@@ -301,10 +301,11 @@ def test_table_pages_use_the_helper_and_its_glue_keys():
     from geo6dpose.report import book_helpers
 
     pages = {p.stem: p.read_text() for p in NOTEBOOKS}
-    table_pages = {s: txt for s, txt in pages.items() if "book_helpers.glue_paper_vs_ours(" in txt}
+    table_pages = {s: txt for s, txt in pages.items()
+                   if "book_helpers.glue_paper_vs_ours(" in txt or "book_helpers.table_page(" in txt}
     assert sorted(table_pages) == sorted(s for s in pages if re.match(r"(0[5-9]|10)_table\d", s))
     for stem, txt in table_pages.items():
-        t = re.search(r"book_helpers\.glue_paper_vs_ours\(\"(\d)\"", txt).group(1)
+        t = re.search(r"book_helpers\.(?:glue_paper_vs_ours|table_page)\(\"(\d)\"", txt).group(1)
         used = {a or b for a, b in _GLUE_USE.findall(txt)}
         keys = book_helpers.glue_keys(t)
         helper_used = {k for k in used if k == keys["table"] or k.startswith(keys["table"] + "-")}

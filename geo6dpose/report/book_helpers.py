@@ -214,3 +214,25 @@ def glue_paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict,
     glue(keys["data"], data_phrase(records, sources), display=False)
     glue(keys["why"], interpretation(table, records, sources), display=False)
     return df
+
+
+def table_page(table: str, extra_columns: dict | None = None, subset: str | None = None, results=None):
+    """A table page's whole hidden cell: the subset (``$GEO6D_SUBSET``, default ``tiny``), the
+    results folder (``REPO/results``), the table's run records (``grid.run_table``, cached by
+    configuration) and data sources, and :func:`glue_paper_vs_ours` on them.
+
+    Returns ``(subset, results, records, sources, table)``, the names the page's own experiment
+    cells (and the notebook test's table check: ``records``, ``table``) use."""
+    import os
+    from pathlib import Path
+
+    import pandas as pd
+
+    from geo6dpose.paths import REPO
+
+    subset = subset or os.environ.get("GEO6D_SUBSET", "tiny")
+    results = Path(results) if results is not None else REPO / "results"
+    pd.set_option("display.max_colwidth", None)
+    records = grid.run_table(table, subset, results)
+    sources = grid.data_sources(subset, results)
+    return subset, results, records, sources, glue_paper_vs_ours(table, records, sources, subset, extra_columns)
