@@ -369,6 +369,26 @@ def test_refit_that_loses_inliers_is_not_kept(backend):
     assert np.asarray(res.n_inliers).tolist() == [22, 22] and np.asarray(res.inlier_mask).all()
 
 
+def reference_refit(src, dst, T, mask, tau, fit=None):
+    """The documented refit loop from a sample's pose ``T`` (4x4) and inliers ``mask`` (N,):
+    Kabsch on the inliers (``fit``, default scipy), recount against ``tau``, keep it unless it
+    loses inliers, repeat while the count grows, at most 4 rounds. Returns the final (T, mask)."""
+    fit = fit or _scipy_fit
+    T = T.copy()
+    for _ in range(4):
+        if mask.sum() < 3:  # Kabsch needs 3 points: fewer inliers keep the sample's pose
+            break
+        R, t = fit(src[mask], dst[mask])
+        m = np.linalg.norm(src @ R.T + t - dst, axis=1) < tau
+        if m.sum() < mask.sum():
+            break
+        grew = m.sum() > mask.sum()
+        T[:3, :3], T[:3, 3], mask = R, t, m
+        if not grew:
+            break
+    return T, mask
+
+
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 @pytest.mark.parametrize("seed, B, N, noise, iterations", [(1, 8, 40, 2.5, 20), (8, 16, 8, 4.0, 3)])
 def test_refit_loop_follows_the_documented_rule(backend, seed, B, N, noise, iterations):
@@ -384,18 +404,7 @@ def test_refit_loop_follows_the_documented_rule(backend, seed, B, N, noise, iter
     raw = ransac_kabsch(src, dst, valid, tau, iterations=iterations, refit=False, backend=backend)
     res = ransac_kabsch(src, dst, valid, tau, iterations=iterations, backend=backend)
     for b in range(B):
-        T, mask = raw.T_scene_from_model[b].copy(), raw.inlier_mask[b]
-        for _ in range(4):
-            if mask.sum() < 3:  # Kabsch needs 3 points: fewer inliers keep the sample's pose
-                break
-            R, t = _scipy_fit(src[b][mask], dst[b][mask])
-            m = np.linalg.norm(src[b] @ R.T + t - dst[b], axis=1) < tau
-            if m.sum() < mask.sum():
-                break
-            grew = m.sum() > mask.sum()
-            T[:3, :3], T[:3, 3], mask = R, t, m
-            if not grew:
-                break
+        T, mask = reference_refit(src[b], dst[b], raw.T_scene_from_model[b], raw.inlier_mask[b], tau)
         np.testing.assert_array_equal(res.inlier_mask[b], mask, err_msg=str(b))
         assert res.n_inliers[b] == mask.sum()
         np.testing.assert_allclose(res.T_scene_from_model[b], T, atol=1e-8, err_msg=str(b))

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from geo6dpose.inference import ransac as rs
 from geo6dpose.inference.ransac import ransac_kabsch
+from test_ransac import reference_refit  # the documented refit loop, replayed
 
 M64 = (1 << 64) - 1
 
@@ -664,18 +665,7 @@ def test_refit_starts_from_exactly_three_inliers():
     res = ransac_kabsch(src, dst, valid, 5.0, refit=True, **kw)
     moved_from_three = 0
     for b in range(16):
-        T, mask = raw.T_scene_from_model[b].copy(), raw.inlier_mask[b]
-        for _ in range(4):
-            if mask.sum() < 3:
-                break
-            R, t = svd_fit(src[b][mask], dst[b][mask])
-            m = _residuals(src[b], dst[b], R, t) < 5.0
-            if m.sum() < mask.sum():
-                break
-            grew = m.sum() > mask.sum()
-            T[:3, :3], T[:3, 3], mask = R, t, m
-            if not grew:
-                break
+        T, mask = reference_refit(src[b], dst[b], raw.T_scene_from_model[b], raw.inlier_mask[b], 5.0, fit=svd_fit)
         np.testing.assert_array_equal(res.inlier_mask[b], mask, err_msg=str(b))
         np.testing.assert_allclose(res.T_scene_from_model[b], T, atol=1e-8, err_msg=str(b))
         moved_from_three += raw.n_inliers[b] == 3 and np.abs(T - raw.T_scene_from_model[b]).max() > 1e-3
