@@ -6,22 +6,24 @@ false positives and misses of a set of detection priors. Units: mm, px, degrees.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import csv
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from geo6dpose.bop import metrics as M
+from geo6dpose.bop.detections import Detection
 from geo6dpose.bop.protocols import mask_iou
+from geo6dpose.config import config_hash, to_dict
+from geo6dpose.geometry import rotation_angle_deg
+from geo6dpose.io import file_digest, read_json, write_json
+from geo6dpose.pipeline import DatasetRun, run_dataset
+from geo6dpose.provenance import code_fingerprint
 
 
 # ---- rotations -------------------------------------------------------------------------------
-
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """Geodesic angle (deg) between rotations ``R_a (...x3x3)`` and ``R_b (...x3x3)`` (broadcast)."""
-    c = (np.trace(np.swapaxes(R_a, -1, -2) @ R_b, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
-
 
 def symmetric_rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray, syms: np.ndarray) -> np.ndarray:
     """``min_S angle(R_est, R_gt S_R)`` (deg) over the symmetry set ``syms (S x 4 x 4)``, model frame.
@@ -88,22 +90,16 @@ def recall_of_errors(errors: np.ndarray, thresholds: np.ndarray, n_targets: int)
 # ---- controlled mask degradations ------------------------------------------------------------
 
 def _disc(k: int) -> np.ndarray:
-    import cv2
-
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
 
 
 def erode(mask: np.ndarray, k: int) -> np.ndarray:
     """``mask (HxW bool)`` eroded by a disc of radius ``k`` px."""
-    import cv2
-
     return cv2.erode(mask.astype(np.uint8), _disc(k)).astype(bool) if k > 0 else mask.copy()
 
 
 def dilate(mask: np.ndarray, k: int) -> np.ndarray:
     """``mask (HxW bool)`` dilated by a disc of radius ``k`` px."""
-    import cv2
-
     return cv2.dilate(mask.astype(np.uint8), _disc(k)).astype(bool) if k > 0 else mask.copy()
 
 
@@ -218,8 +214,6 @@ def count_priors(priors: dict, gt_masks: dict, targets, min_iou: float = 0.5) ->
 
 def read_per_object(path: str | Path) -> dict[int, dict[str, float]]:
     """``{obj_id: {targets, ar_vsd, ar_mssd, ar_mspd, ar}}`` from the evaluator's ``per_object_recalls.csv``."""
-    import csv
-
     with open(path, newline="") as f:
         return {int(r["obj_id"]): {k: float(v) for k, v in r.items() if k != "obj_id"} for r in csv.DictReader(f)}
 
@@ -232,11 +226,6 @@ def cached_gt_mask_run(src, onboarding, inference, out_root: str | Path, *, view
     holding the result CSV, its side file and the evaluator's score files. Keyed by the configs,
     the targets, the code and the backbone's name; a folder with ``done.json`` is reused as is.
     ``view`` / ``backbone``: what onboarding and estimation see (the oracle's dataset view)."""
-    from geo6dpose.config import config_hash, to_dict
-    from geo6dpose.io import file_digest, write_json
-    from geo6dpose.pipeline import DatasetRun, run_dataset
-    from geo6dpose.provenance import code_fingerprint
-
     key = config_hash({"onb": to_dict(onboarding), "inf": to_dict(inference), "code": code_fingerprint(),
                        "targets": file_digest(src.targets_path) if src.targets_path else None,
                        "data": src.label, "backbone": getattr(backbone, "name", onboarding.backbone.name)})
@@ -251,8 +240,6 @@ def cached_gt_mask_run(src, onboarding, inference, out_root: str | Path, *, view
 
 def run_files(out: str | Path) -> tuple[Path, dict, dict]:
     """(result CSV, side file, scores) of a run folder (a grid run or :func:`cached_gt_mask_run`'s)."""
-    from geo6dpose.io import read_json
-
     out = Path(out)
     (csv,) = sorted(out.glob("*-test.csv"))
     return csv, read_json(str(csv) + ".info.json"), read_json(out / "scores_bop19.json")
@@ -297,11 +284,6 @@ def harder_detections(detections, shape: tuple[int, int], obj_ids, *, fp_per_ima
     score moved by ``N(0, score_jitter)`` (clipped to [0.05, 1]) and ``fp_per_image`` extra false
     positives per image -- an ellipse blob (10-50 px half-axes) at a random place, a random object of
     ``obj_ids``, score ``U(fp_score)``. ``shape``: (H, W) of the images. Seeded; returns a new list."""
-    import cv2
-    from dataclasses import replace
-
-    from geo6dpose.bop.detections import Detection
-
     rng = np.random.default_rng(seed)
     H, W = shape
     out = [replace(d, score=float(np.clip(d.score + rng.normal(0, score_jitter), 0.05, 1.0))) for d in detections]
