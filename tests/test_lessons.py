@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from geo6dpose.report import lessons as L
 
@@ -88,3 +89,22 @@ def test_harder_detections_add_seeded_false_positives_and_keep_the_true_ones():
     again = L.harder_detections(dets, (40, 60), [3, 4], fp_per_image=2, seed=1)
     assert [d.score for d in again] == [d.score for d in hard]
     assert {k: len(v) for k, v in L.by_image(hard, [(1, 1), (1, 2)]).items()} == {(1, 1): 3, (1, 2): 0}
+
+
+def test_camera_motion_recovers_a_known_camera_move():
+    rng = np.random.default_rng(0)
+    T_move = np.eye(4)  # T_cam_a_from_cam_b: 7 deg about a tilted axis and 30 mm
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    T_move[:3, :3] = Rotation.from_rotvec(np.deg2rad(7.0) * axis).as_matrix()
+    T_move[:3, 3] = [18.0, 0.0, 24.0]
+    T_b = {}
+    for o in (1, 5, 6):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        T[:3, 3] = rng.uniform(-100, 100, 3) + [0, 0, 800]
+        T_b[o] = T
+    T_a = {o: T_move @ T for o, T in T_b.items()}
+    T_a[9] = np.eye(4)  # only in frame a: ignored
+    deg, mm = L.camera_motion(T_a, T_b)
+    assert deg == pytest.approx(7.0, abs=1e-9) and mm == pytest.approx(30.0, abs=1e-9)
+    assert np.isnan(L.camera_motion({1: np.eye(4)}, {2: np.eye(4)})[0])

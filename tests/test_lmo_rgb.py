@@ -10,7 +10,10 @@ import pytest
 from geo6dpose.bop import protocols
 from geo6dpose.bop.dataset import BopDataset
 from geo6dpose.errors import DataError
+from geo6dpose.datagen import sources
 from geo6dpose.datagen.lmo_rgb import LABEL, available_images, build_lmo_rgb, is_rendered_depth
+from geo6dpose.datagen.sources import nearest_frames
+from geo6dpose.report.paper import NAMED_LMO_IMAGES
 
 from data_scripts import make_lmo_rgb
 
@@ -83,3 +86,28 @@ def test_script_errors_in_one_line(shared_data, tmp_path, capsys):
     assert err.count("\n") == 1 and "no real RGB image for id(s) [4]" in err
     with pytest.raises(DataError, match="not found"):
         build_lmo_rgb(tmp_path / "nowhere", tmp_path / "o")
+
+
+def test_nearest_frames_replace_a_missing_id_by_its_neighbours():
+    assert nearest_frames(5, [3, 5, 9]) == [5]
+    assert nearest_frames(6, [3, 5, 9]) == [5, 9]
+    assert nearest_frames(1, [3, 5]) == [3] and nearest_frames(12, [3, 5]) == [5]
+    assert nearest_frames(4, []) == []
+
+
+def test_the_paper_named_images_come_as_their_nearest_real_frames(shared_data, tmp_path, monkeypatch):
+    """2-124, 2-221 and 2-903 (the paper's supplementary LM-O figure) are not among the 100 real RGB
+    images; their neighbouring frames are, and the source holds exactly those frames' targets."""
+    named = sorted(i for _, i in NAMED_LMO_IMAGES)
+    have = available_images(shared_data)
+    assert not set(named) & set(have)
+    frames = [119, 126, 219, 224, 902, 904]
+    root = build_lmo_rgb(shared_data, tmp_path / "built", frames, progress=False).parent
+    every = sources.DataSource("lmo", root, LABEL, None, None, "none")
+    monkeypatch.setattr(sources, "shared_data_root", lambda: shared_data)
+    monkeypatch.setattr(sources, "lmo_rgb_source", lambda results, selection: every)
+    src, shown = sources.named_lmo_images_source(tmp_path, "tiny", named)
+    assert shown == {124: [119, 126], 221: [219, 224], 903: [902, 904]}
+    assert sorted({t["im_id"] for t in json.loads(src.targets_path.read_text())}) == frames
+    assert LABEL in src.label and "nearest" in src.label
+    assert {(g.obj_id) for g in src.dataset().gt(2, 902)} >= {6, 11}  # the cat and the glue are there

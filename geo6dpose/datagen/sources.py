@@ -98,10 +98,57 @@ def lmo_rgb_source(results: Path, selection: dict | None = TINY_LMO_RGB_SELECTIO
         return DataSource("lmo", root, f"{LMO_RGB_LABEL} ({len(available_images(shared_data_root()))} images)", None,
                           None, "no CNOS detections for real RGB with rendered depth")
     ids = available_images(shared_data_root())[selection["start"]::selection["step"]][: selection["count"]]
-    tg = [t for t in read_json(root / "lmo" / "test_targets_bop19.json") if t["im_id"] in set(ids)]
-    tpath = _write_if_changed(Path(results) / "tiny_lmo_rgb_targets.json", tg)
-    return DataSource("lmo", root, f"{LMO_RGB_LABEL}: {len(ids)} images, tiny selection (not LM-O's RGB-D)", tpath,
-                      None, "no CNOS detections for real RGB with rendered depth")
+    return _restricted(root, ids, Path(results) / "tiny_lmo_rgb_targets.json",
+                       f"{LMO_RGB_LABEL}: {len(ids)} images, tiny selection (not LM-O's RGB-D)",
+                       "no CNOS detections for real RGB with rendered depth")
+
+
+def _restricted(root: Path, ids: list[int], targets_file: Path, label: str, detections_label: str) -> DataSource:
+    """LM-O under ``root`` restricted to images ``ids`` of scene 2 by a targets file written to ``targets_file``."""
+    tg = [t for t in read_json(root / "lmo" / "test_targets_bop19.json")
+          if t["scene_id"] == LMO_IMAGE[0] and t["im_id"] in set(ids)]
+    return DataSource("lmo", root, label, _write_if_changed(targets_file, tg), None, detections_label)
+
+
+def nearest_frames(im_id: int, available: list[int]) -> list[int]:
+    """``[im_id]`` when it is available, else its nearest available ids below and above (one or two).
+
+    LM-O's scene 2 is one static scene filmed from a moving camera, so the nearest frames show the
+    same objects in the same places -- but the BOP'19 ids are sampled frames, and the camera can move
+    tens of degrees between neighbouring ids (measure it, e.g. ``report.lessons.camera_motion``)."""
+    if im_id in available:
+        return [im_id]
+    below, above = [i for i in available if i < im_id], [i for i in available if i > im_id]
+    return ([max(below)] if below else []) + ([min(above)] if above else [])
+
+
+def named_lmo_images_source(results: Path, subset: str, im_ids: list[int]) -> tuple[DataSource, dict[int, list[int]]] | None:
+    """The LM-O images ``im_ids`` of scene 2 (the paper's named ones), or their nearest frames.
+
+    ``full`` subset: the downloaded LM-O (real RGB-D) when it holds them. ``tiny``: the real RGB of
+    ``../shared/data/lmo_rgb`` with rendered depth, each id replaced by :func:`nearest_frames` when
+    its RGB is not among the 100. Returns the source (restricted to the frames shown) and
+    ``{named id: [frame ids shown for it]}``; None when no LM-O RGB is present."""
+    results = Path(results)
+    if subset == "full":
+        lmo = bop_sources().get("lmo")
+        if lmo is None:
+            return None
+        scene = lmo.root / "lmo" / "test" / f"{LMO_IMAGE[0]:06d}" / "rgb"
+        have = sorted(int(p.stem) for p in scene.glob("*.png"))
+        shown = {i: nearest_frames(i, have) for i in im_ids}
+        ids = sorted({f for fs in shown.values() for f in fs})
+        return _restricted(lmo.root, ids, results / "named_lmo_targets.json",
+                           f"{lmo.label}: {len(ids)} images the paper names", lmo.detections_label), shown
+    every = lmo_rgb_source(results, None)
+    if every is None:
+        return None
+    root = every.root
+    shown = {i: nearest_frames(i, available_images(shared_data_root())) for i in im_ids}
+    ids = sorted({f for fs in shown.values() for f in fs})
+    return _restricted(root, ids, results / "named_lmo_rgb_targets.json",
+                       f"{LMO_RGB_LABEL}: {len(ids)} images, the frames nearest the paper's named ones "
+                       f"(not LM-O's RGB-D)", "no CNOS detections for real RGB with rendered depth"), shown
 
 
 def synthetic_set(root: Path) -> Path:

@@ -67,6 +67,21 @@ def template_errors(R_cam_from_crop: np.ndarray, T_templates: np.ndarray, chosen
                           float(symmetric_rotation_error_deg(R_pose, R_gt, syms)))
 
 
+def camera_motion(T_a: dict[int, np.ndarray], T_b: dict[int, np.ndarray]) -> tuple[float, float]:
+    """(deg, mm): how far the camera moved between two frames of a static scene.
+
+    ``T_a``, ``T_b``: ``{obj_id: T_cam_from_obj (4x4)}`` of the objects annotated in each frame. For a
+    static object ``T_cam_a_from_cam_b = T_a T_b^-1``; its rotation angle and the distance between the
+    camera centres are returned as the medians over the objects both frames hold (NaN when none)."""
+    common = sorted(set(T_a) & set(T_b))
+    if not common:
+        return float("nan"), float("nan")
+    rel = np.stack([T_a[o] @ np.linalg.inv(T_b[o]) for o in common])  # (C x 4 x 4) T_cam_a_from_cam_b
+    angles = rotation_angle_deg(rel[:, :3, :3], np.eye(3)[None])
+    # camera b's centre seen from camera a is the translation of T_cam_a_from_cam_b
+    return float(np.median(angles)), float(np.median(np.linalg.norm(rel[:, :3, 3], axis=1)))
+
+
 # ---- pose errors recomputed on a page (the check against the evaluator) ----------------------
 
 def mssd_mspd_errors(R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, K: np.ndarray,

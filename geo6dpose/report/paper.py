@@ -79,3 +79,13 @@ FIG4_PEERS_LMO = {"FoundPose": (39.7, 2.16), "PicoPose": (46.3, 0.66), "GigaPose
 
 # Sec. 3.3 design: (alpha, delta) -> N_V as the paper states them.
 TEMPLATE_COUNTS = {(25, 60): 396, (15, 45): 1464, (20, 60): 618, (30, 60): 270, (30, 45): 360, (45, 60): 120}
+
+# Supplementary material, Fig. "LM-O": the images the paper discusses by name, with what it says went
+# wrong there (LM-O object id, its name, the paper's explanation), in the paper's order.
+NAMED_LMO_IMAGES = {
+    (2, 124): ((1, "ape", "misaligned: a challenging viewpoint (ambiguous contours or self-occlusion)"),),
+    (2, 221): ((10, "egg tray", "misaligned: a challenging viewpoint (ambiguous contours or self-occlusion)"),),
+    (2, 903): ((6, "cat", "misaligned: a challenging viewpoint (ambiguous contours or self-occlusion)"),
+               (11, "glue bottle", "fallback: depth in the mask too sparse for matching; best template at the "
+                                   "median depth, centred in the mask")),
+}
