@@ -217,7 +217,8 @@ def _generated_captions(key: str) -> list[str]:
     Any other key: no known text (a caption leaning on it must name both itself)."""
     from geo6dpose.report import book_helpers
 
-    t = next((t for t in tables.CAPTIONS if book_helpers.glue_keys(t)["caption"] == key), None)
+    kinds = ("caption", "chart-caption", "table-caption")
+    t, kind = next(((t, k) for t in tables.CAPTIONS for k in kinds if book_helpers.glue_keys(t)[k] == key), (None, None))
     if t is None:
         return [f"<glued {key}>"]
     out = []
@@ -227,7 +228,8 @@ def _generated_captions(key: str) -> list[str]:
             for none_done in (False, True):
                 recs = [grid.RunRecord(s, "done" if not none_done and (have_weights or s.backbone == grid.CLASSICAL)
                                        else "not run: x") for s in specs]
-                out.append(tables.table_caption(t, subset, recs, "some CPU"))
+                caption = tables.table_caption(t, subset, recs, "some CPU")
+                out.append(caption if kind == "caption" else book_helpers.figure_captions(t, caption)[key])
     return out
 
 
@@ -280,7 +282,8 @@ def test_generated_table_captions_name_backbone_and_data(t):
     """What ``{glue:text}`tableN-caption``` shows, in every case (subset, weights, nothing run)."""
     from geo6dpose.report import book_helpers
 
-    assert caption_gaps(f"{{glue:text}}`{book_helpers.glue_keys(t)['caption']}`") == []
+    for kind in ("caption", "chart-caption", "table-caption"):
+        assert caption_gaps(f"{{glue:text}}`{book_helpers.glue_keys(t)[kind]}`") == []
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
@@ -299,18 +302,20 @@ def test_table_pages_use_the_helper_and_its_glue_keys():
     from geo6dpose.report import book_helpers
 
     pages = {p.stem: p.read_text() for p in NOTEBOOKS}
-    table_pages = {s: txt for s, txt in pages.items()
-                   if "book_helpers.glue_paper_vs_ours(" in txt or "book_helpers.table_page(" in txt}
+    table_pages = {s: txt for s, txt in pages.items() if "book_helpers.table_page(" in txt}
     assert sorted(table_pages) == sorted(s for s in pages if re.match(r"(0[5-9]|10)_table\d", s))
     for stem, txt in table_pages.items():
-        t = re.search(r"book_helpers\.(?:glue_paper_vs_ours|table_page)\(\"(\d)\"", txt).group(1)
+        assert "glue_paper_vs_ours(" not in txt, stem  # the one call only
+        t = re.search(r"book_helpers\.table_page\(\"(\d)\"", txt).group(1)
         used = {a or b for a, b in _GLUE_USE.findall(txt)}
         keys = book_helpers.glue_keys(t)
         own = set(re.findall(r"\bglue\(\s*[\"']([^\"']+)[\"']", txt))  # keys the page glues itself
         helper_used = {k for k in used if k == keys["table"] or k.startswith(keys["table"] + "-")} - own
         assert helper_used <= set(keys.values()), (stem, helper_used - set(keys.values()))  # no unknown key
         assert used - set(keys.values()) <= own, (stem, sorted(used - set(keys.values()) - own))
-        required = {keys["chart"], keys["table"], keys["caption"], keys["why"]}  # why: the computed interpretation
+        # the figures' captions are the helper's (written once); why: the computed interpretation
+        required = {keys["chart"], keys["table"], keys["chart-caption"], keys["table-caption"], keys["why"]}
+        assert "Bars: grey" not in txt and "Per row: our AR" not in txt, stem  # no copied caption text
         assert required <= used, (stem, required - used)
         assert "def backbone_used" not in txt and "tables.table_rows(" not in txt and "plt.barh(" not in txt, stem
 

@@ -57,8 +57,8 @@ TABLE_DUMP = (
 
 
 def is_table_notebook(text: str) -> bool:
-    # the table pages' one cell: `records`, `table` (glue_paper_vs_ours, or table_page around it)
-    return "book_helpers.glue_paper_vs_ours(" in text or "book_helpers.table_page(" in text
+    # the table pages' one cell, book_helpers.table_page: it defines `records` and `table`
+    return "book_helpers.table_page(" in text
 
 
 def check_table_against_runs(rows: list[dict], out_dirs: list[str | None]) -> int:

@@ -74,9 +74,27 @@ def paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict, subs
 
 def glue_keys(table: str) -> dict[str, str]:
     """The glue keys of a table page: ``{"chart": "table6-chart", "table": "table6", "caption":
-    "table6-caption", "data": "table6-data", "why": "table6-why"}``."""
+    "table6-caption", "chart-caption": "table6-chart-caption", "table-caption":
+    "table6-table-caption", "data": "table6-data", "why": "table6-why"}``."""
     return {"chart": f"table{table}-chart", "table": f"table{table}", "caption": f"table{table}-caption",
+            "chart-caption": f"table{table}-chart-caption", "table-caption": f"table{table}-table-caption",
             "data": f"table{table}-data", "why": f"table{table}-why"}
+
+
+def figure_captions(table: str, caption: str) -> dict[str, str]:
+    """The two captions every table page shows, under their glue keys: the chart's and the table's
+    (the table caption, then how to read the figure), written here once for all six pages."""
+    keys = glue_keys(table)
+    return {
+        keys["chart-caption"]: f"{caption}. Bars: grey, the paper's AR; blue, ours (the data and backbone of "
+                               "each row are in the table below); a row that could not run here has no blue bar.",
+        keys["table-caption"]: f"{caption}. Per row: our AR (%) and time per image (s), with the data, protocol "
+                               "and backbone of its run (or the reason it did not run); the paper columns are the "
+                               "authors' numbers. A row named \"stand-in for X\" ran the weight-free classical "
+                               f"backbone instead of the DINO model X. The rows come from grid.run_table(\"{table}\"), "
+                               f"the runs make tables writes to results/tables/table{table}.md (cached by "
+                               "configuration in results/runs/).",
+    }
 
 
 def _source(record: grid.RunRecord, sources: dict):
@@ -211,6 +229,8 @@ def glue_paper_vs_ours(table: str, records: list[grid.RunRecord], sources: dict,
     plt.close(fig)  # shown once, by the page's {glue:figure}, not again as this cell's output
     glue(keys["table"], df, display=False)
     glue(keys["caption"], caption, display=False)
+    for key, text in figure_captions(table, caption).items():
+        glue(key, text, display=False)
     glue(keys["data"], data_phrase(records, sources), display=False)
     glue(keys["why"], interpretation(table, records, sources), display=False)
     return df
