@@ -74,6 +74,33 @@ class Hypotheses:
 
 
 @dataclass(frozen=True)
+class Selection:
+    """What RANSAC-Kabsch and the WAE made of one instance's template ranking (k = top-k).
+
+    Attributes:
+        hypotheses: :class:`Hypotheses` of the top-k templates; None when there were too few
+            scene points to run RANSAC.
+        cloud: (<=4000 x 3) the masked depth's point cloud the WAE read (mm), or None.
+        wae: (k,) float64 WAE of every hypothesis (mm; inf where undefined), or None.
+        best: index into the top-k of the selected hypothesis, or None.
+        fallback: None, or why the estimator falls back (every field after the failing stage is None).
+    """
+
+    hypotheses: Hypotheses | None = None
+    cloud: np.ndarray | None = None
+    wae: np.ndarray | None = None
+    best: int | None = None
+    fallback: str | None = None
+
+    @property
+    def T_cam_from_obj(self) -> np.ndarray | None:
+        """(4x4) float64 the selected hypothesis' pose, or None."""
+        if self.best is None:
+            return None
+        return torch.as_tensor(self.hypotheses.ransac.T_scene_from_model)[self.best].cpu().numpy().astype(np.float64)
+
+
+@dataclass(frozen=True)
 class InstanceInput:
     """One instance to estimate: which object, where (visible mask), and the detector's score."""
 
@@ -316,6 +343,28 @@ class Geo6DPoseEstimator:
                                         torch.from_numpy(obj.model_points).to(dev), torch.from_numpy(mask).to(dev),
                                         torch.as_tensor(K, device=dev))
 
+    def select(self, obj_id: int, ranking: TemplateRanking, use: np.ndarray, n_s: int, xyz: np.ndarray,
+               mask: np.ndarray, depth, K, selector: str | None = None, clock=None) -> Selection:
+        """RANSAC-Kabsch on the top-k templates, the WAE of each hypothesis and the selection,
+        stopping where the estimator falls back (too few scene points, no hypothesis with enough
+        inliers, no finite WAE). ``selector`` overrides the config's; ``clock(stage, t) -> t``
+        times the ``ransac`` and ``wae`` stages."""
+        cfg = self.cfg
+        clock = clock or (lambda stage, t: t)
+        if n_s < cfg.min_scene_points:
+            return Selection(fallback=f"{n_s} valid scene points < {cfg.min_scene_points}")
+        t = time.perf_counter()
+        hyps = self.hypotheses(obj_id, ranking, use, xyz)
+        t = clock("ransac", t)
+        if not bool(torch.as_tensor(hyps.ransac.valid).any()):
+            return Selection(hyps, fallback=f"no hypothesis with >= {cfg.min_inliers} inliers")
+        cloud = self.scene_cloud(mask, depth, K)
+        wae = np.asarray(torch.as_tensor(self.alignment_errors(obj_id, hyps, cloud, mask, K)).cpu().numpy(), np.float64)
+        best = select_hypothesis(wae, torch.as_tensor(hyps.ransac.n_inliers).cpu().numpy(),
+                                 torch.as_tensor(hyps.ransac.valid).cpu().numpy(), selector or cfg.selector)
+        clock("wae", t)
+        return Selection(hyps, cloud, wae, best, None if best is not None else "no hypothesis with a finite WAE")
+
     def _estimate_instance(self, inst: InstanceInput, cam, feat: torch.Tensor, depth, K, clock) -> PoseResult:
         cfg = self.cfg
         db, obj = self.databases[inst.obj_id], self.objects[inst.obj_id]
@@ -329,27 +378,15 @@ class Geo6DPoseEstimator:
         t = clock("pca", t)
         ranking = self.rank_templates(inst.obj_id, desc)
         top, scores = ranking.top, ranking.scores
-        t = clock("matching", t)
-        if n_s < cfg.min_scene_points:
-            return self._fallback(inst, cam, db, int(top[0]), n_s,
-                                  f"{n_s} valid scene points < {cfg.min_scene_points}", depth, K, float(scores[top[0]]))
-        hyps = self.hypotheses(inst.obj_id, ranking, use, xyz)
-        hyp, src, valid, tau = hyps.ransac, hyps.src, hyps.valid, hyps.tau
-        t = clock("ransac", t)
-        if not bool(torch.as_tensor(hyp.valid).any()):
-            return self._fallback(inst, cam, db, int(top[0]), n_s, f"no hypothesis with >= {cfg.min_inliers} inliers",
-                                  depth, K, float(scores[top[0]]))
-        cloud = self.scene_cloud(mask, depth, K)
-        wae = self.alignment_errors(inst.obj_id, hyps, cloud, mask, K)
-        T = torch.as_tensor(hyp.T_scene_from_model)
-        best = select_hypothesis(wae, torch.as_tensor(hyp.n_inliers).cpu().numpy(),
-                                 torch.as_tensor(hyp.valid).cpu().numpy(), cfg.selector)
-        t = clock("wae", t)
-        if best is None:
-            return self._fallback(inst, cam, db, int(top[0]), n_s, "no hypothesis with a finite WAE", depth, K,
-                                  float(scores[top[0]]))
+        clock("matching", t)
+        sel = self.select(inst.obj_id, ranking, use, n_s, xyz, mask, depth, K, clock=clock)
+        if sel.fallback is not None:
+            return self._fallback(inst, cam, db, int(top[0]), n_s, sel.fallback, depth, K, float(scores[top[0]]))
+        best, wae, cloud = sel.best, sel.wae, sel.cloud
+        hyp, src, valid, tau = sel.hypotheses.ransac, sel.hypotheses.src, sel.hypotheses.valid, sel.hypotheses.tau
+        t = time.perf_counter()
         w = float(wae[best])
-        T_best = T[best].cpu().numpy().astype(np.float64)
+        T_best = sel.T_cam_from_obj
         refinement = None
         if cfg.refine == "icp":
             refinement = self._refine(T_best, w, obj, cloud, src[best].cpu().numpy(), valid[best].cpu().numpy(),

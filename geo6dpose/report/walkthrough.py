@@ -4,11 +4,11 @@
 ``04_pose_hypotheses_wae`` display: crop -> backbone -> PCA (:func:`geo6dpose.diagnostics.probe.scene_stage`)
 -> mutual nearest neighbours, template scores and top-k (``rank_templates``) -> RANSAC-Kabsch per
 top-k template (``hypotheses``) -> WAE of each hypothesis (``scene_cloud``, ``alignment_errors``)
--> selection (:func:`geo6dpose.inference.wae.select_hypothesis`). Every stage is the estimator's
-own method, the ones :meth:`Geo6DPoseEstimator._estimate_instance` calls, so the record cannot
-drift from the estimator; ``tests/test_walkthrough.py`` checks that its selected pose is the
-estimator's. Like the probe it has no fallback and no refiner: where the estimator would fall
-back, the later fields are None and ``fallback`` says why.
+-> selection; the last three are one estimator stage, ``select`` (its fallback rules included). Every
+stage is the estimator's own method, the ones :meth:`Geo6DPoseEstimator._estimate_instance` calls, so
+the record cannot drift from the estimator; ``tests/test_walkthrough.py`` checks that its selected pose
+is the estimator's. Like the probe it places no fallback pose and runs no refiner: where the
+estimator would fall back, the later fields are None and ``fallback`` says why.
 """
 from __future__ import annotations
 
@@ -20,7 +20,6 @@ import torch
 from geo6dpose.diagnostics.probe import scene_stage
 from geo6dpose.inference import crop as cropping
 from geo6dpose.inference.estimator import Hypotheses, TemplateRanking
-from geo6dpose.inference.wae import select_hypothesis
 
 
 @dataclass(frozen=True)
@@ -103,7 +102,6 @@ def walkthrough(est, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, obj_id: 
     (the estimator's :func:`prepare_inputs` cleaning is not applied: pass clean BOP data). Returns None
     for an empty mask or a crop without a foreground patch (the estimator's fallbacks before matching).
     """
-    cfg = est.cfg
     mask = np.asarray(mask, bool)
     stage = scene_stage(est, rgb, depth, K, obj_id, mask)
     if stage is None:
@@ -114,17 +112,8 @@ def walkthrough(est, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, obj_id: 
                 desc=desc, ranking=ranking)
     if not ransac:
         return Walkthrough(**head)
-    if n_s < cfg.min_scene_points:
-        return Walkthrough(**head, fallback=f"{n_s} valid scene points < {cfg.min_scene_points}")
-    hyps = est.hypotheses(obj_id, ranking, use, xyz)
-    dst = torch.from_numpy(xyz[np.nonzero(use)[0]]).to(est.device)[None].expand(len(ranking.top), -1, -1)
-    if not bool(torch.as_tensor(hyps.ransac.valid).any()):
-        return Walkthrough(**head, hypotheses=hyps, dst=dst, fallback=f"no hypothesis with >= {cfg.min_inliers} inliers")
-    cloud = est.scene_cloud(mask, depth, K)
-    wae = np.asarray(torch.as_tensor(est.alignment_errors(obj_id, hyps, cloud, mask, K)).cpu().numpy(), np.float64)
-    best = select_hypothesis(wae, torch.as_tensor(hyps.ransac.n_inliers).cpu().numpy(),
-                             torch.as_tensor(hyps.ransac.valid).cpu().numpy(), selector or cfg.selector)
-    T = None if best is None else \
-        torch.as_tensor(hyps.ransac.T_scene_from_model)[best].cpu().numpy().astype(np.float64)
-    return Walkthrough(**head, hypotheses=hyps, dst=dst, cloud=cloud, wae=wae, selected=best, T_cam_from_obj=T,
-                       fallback=None if best is not None else "no hypothesis with a finite WAE")
+    sel = est.select(obj_id, ranking, use, n_s, xyz, mask, depth, K, selector=selector)
+    dst = None if sel.hypotheses is None else \
+        torch.from_numpy(xyz[np.nonzero(use)[0]]).to(est.device)[None].expand(len(ranking.top), -1, -1)
+    return Walkthrough(**head, hypotheses=sel.hypotheses, dst=dst, cloud=sel.cloud, wae=sel.wae, selected=sel.best,
+                       T_cam_from_obj=sel.T_cam_from_obj, fallback=sel.fallback)
