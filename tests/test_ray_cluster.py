@@ -61,8 +61,11 @@ def _free_port() -> int:
 
 
 def _env(home: Path, ray_tmp: Path, tmp: Path, **extra: str) -> dict:
-    """This process's environment without any Ray or geo6dpose setting, for a user at ``home``."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_", "GEO6D_"))}
+    """This process's environment without any Ray or geo6dpose setting, for a user at ``home`` --
+    except where the real data is (``GEO6D_SHARED_DATA``, as conftest reads it): a clone that does
+    not sit beside ``shared/`` would otherwise find no dataset and run an empty grid."""
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("RAY_", "GEO6D_")) or k == "GEO6D_SHARED_DATA"}
     env.update(HOME=str(home), RAY_TMPDIR=str(ray_tmp), GEO6D_TEST_SCALE=TEST_SCALE,
                GEO6D_WEIGHTS=str(tmp / "no-weights"), GEO6D_SUBSET="tiny", PYTHONUNBUFFERED="1")
     env.update(extra)
