@@ -302,16 +302,23 @@ def test_tri_area2_is_the_squared_cross_product():
 # ---- scoring and masks --------------------------------------------------------------------------
 
 
-def test_score_counts_strict_inliers_and_sums_their_residuals():
-    rng = np.random.default_rng(6)
-    n = 9
-    R = Rotation.random(random_state=6).as_matrix()
+def _pairs_at_residuals(seed: int, r: np.ndarray):
+    """``(P, Q, R, t)``: random model points P (3 x n) and scene points Q = R P + t moved by
+    residuals of norm ``r (n,)`` in random directions."""
+    rng = np.random.default_rng(seed)
+    n = len(r)
+    R = Rotation.random(random_state=seed).as_matrix()
     t = rng.normal(0, 10, 3)
     P = rng.normal(0, 20, (3, n))
     E = rng.normal(0, 1, (3, n))
     E /= np.linalg.norm(E, axis=0)
+    return P, R @ P + t[:, None] + E * r, R, t
+
+
+def test_score_counts_strict_inliers_and_sums_their_residuals():
     r = np.array([0.5, 1.0, 2.0 + 1e-9, 2.0 - 1e-9, 3.5, 0.0, 10.0, 1.5, 2.5])  # residual norms; thr = 2
-    Q = R @ P + t[:, None] + E * r
+    n = len(r)
+    P, Q, R, t = _pairs_at_residuals(6, r)
     cnt, res = rs._score(P, Q, n, R, t, 4.0)
     inl = r < 2.0
     assert cnt == inl.sum() == 5
@@ -321,15 +328,9 @@ def test_score_counts_strict_inliers_and_sums_their_residuals():
 
 
 def test_mask_writes_the_strict_inliers_at_their_rows():
-    rng = np.random.default_rng(8)
-    n = 6
-    R = Rotation.random(random_state=8).as_matrix()
-    t = rng.normal(0, 10, 3)
-    P = rng.normal(0, 20, (3, n))
-    E = rng.normal(0, 1, (3, n))
-    E /= np.linalg.norm(E, axis=0)
     r = np.array([0.5, 2.0 + 1e-9, 3.0, 2.0 - 1e-9, 0.0, 7.0])
-    Q = R @ P + t[:, None] + E * r
+    n = len(r)
+    P, Q, R, t = _pairs_at_residuals(8, r)
     idx = np.array([7, 1, 4, 0, 9, 3])
     mask = np.zeros(10, np.bool_)
     mask[[2, 5]] = True  # rows outside idx are left as they are

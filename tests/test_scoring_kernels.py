@@ -11,19 +11,7 @@ import pytest
 
 from geo6dpose.bop import scoring as S
 
-
-def match_poses(errs, valid, th):
-    """bop_toolkit pose_matching.match_poses for estimates already in score order: each takes the
-    unmatched valid GT of lowest error strictly below th (first GT on ties)."""
-    matched = set()
-    for i in range(errs.shape[0]):
-        best, best_e = -1, th
-        for j in range(errs.shape[1]):
-            if valid[j] and j not in matched and errs[i, j] < best_e:
-                best, best_e = j, errs[i, j]
-        if best >= 0:
-            matched.add(best)
-    return [j in matched for j in range(errs.shape[1])]
+from test_scoring import match_poses_reference  # bop_toolkit's match_poses, written out once
 
 
 def _layout(groups, K, pad_gt=0):
@@ -61,7 +49,9 @@ def test_greedy_match_is_bop_toolkit_match_poses(seed, pad_gt):
     for (e, v), g0 in zip(groups, gs):
         for k in range(K):
             for t, thr in enumerate(th):
-                want[g0:g0 + len(v), k, t] = match_poses(e[:, :, k], v, thr)
+                # the kernel's estimates are already in score order: distinct descending scores
+                matched = match_poses_reference(e[:, :, k], np.arange(len(e))[::-1], v, thr)
+                want[g0:g0 + len(v), k, t] = [j in matched for j in range(len(v))]
     np.testing.assert_array_equal(m, want)
 
 

@@ -131,24 +131,22 @@ def named_lmo_images_source(results: Path, subset: str, im_ids: list[int]) -> tu
     ``{named id: [frame ids shown for it]}``; None when no LM-O RGB is present."""
     results = Path(results)
     if subset == "full":
-        lmo = bop_sources().get("lmo")
-        if lmo is None:
+        src = bop_sources().get("lmo")
+        if src is None:
             return None
-        scene = lmo.root / "lmo" / "test" / f"{LMO_IMAGE[0]:06d}" / "rgb"
+        scene = src.root / "lmo" / "test" / f"{LMO_IMAGE[0]:06d}" / "rgb"
         have = sorted(int(p.stem) for p in scene.glob("*.png"))
-        shown = {i: nearest_frames(i, have) for i in im_ids}
-        ids = sorted({f for fs in shown.values() for f in fs})
-        return _restricted(lmo.root, ids, results / "named_lmo_targets.json",
-                           f"{lmo.label}: {len(ids)} images the paper names", lmo.detections_label), shown
-    every = lmo_rgb_source(results, None)
-    if every is None:
-        return None
-    root = every.root
-    shown = {i: nearest_frames(i, available_images(shared_data_root())) for i in im_ids}
+        targets_file, label = results / "named_lmo_targets.json", src.label
+    else:
+        src = lmo_rgb_source(results, None)
+        if src is None:
+            return None
+        have = available_images(shared_data_root())
+        targets_file, label = results / "named_lmo_rgb_targets.json", f"{LMO_RGB_LABEL} (not LM-O's RGB-D)"
+    shown = {i: nearest_frames(i, have) for i in im_ids}
     ids = sorted({f for fs in shown.values() for f in fs})
-    return _restricted(root, ids, results / "named_lmo_rgb_targets.json",
-                       f"{LMO_RGB_LABEL}: {len(ids)} images, the frames nearest the paper's named ones "
-                       f"(not LM-O's RGB-D)", "no CNOS detections for real RGB with rendered depth"), shown
+    return _restricted(src.root, ids, targets_file, f"{label}: {len(ids)} images, the paper's named ones or the "
+                       f"frames nearest them", src.detections_label), shown
 
 
 def synthetic_set(root: Path) -> Path:

@@ -17,7 +17,7 @@ from geo6dpose.bop import metrics as M
 from geo6dpose.bop.detections import Detection
 from geo6dpose.bop.protocols import mask_iou
 from geo6dpose.config import config_hash, to_dict
-from geo6dpose.geometry import rotation_angle_deg
+from geo6dpose.geometry import invert_transform, rotation_angle_deg
 from geo6dpose.io import file_digest, read_json, write_json
 from geo6dpose.pipeline import DatasetRun, run_dataset
 from geo6dpose.provenance import code_fingerprint
@@ -76,7 +76,7 @@ def camera_motion(T_a: dict[int, np.ndarray], T_b: dict[int, np.ndarray]) -> tup
     common = sorted(set(T_a) & set(T_b))
     if not common:
         return float("nan"), float("nan")
-    rel = np.stack([T_a[o] @ np.linalg.inv(T_b[o]) for o in common])  # (C x 4 x 4) T_cam_a_from_cam_b
+    rel = np.stack([T_a[o] @ invert_transform(T_b[o]) for o in common])  # (C x 4 x 4) T_cam_a_from_cam_b
     angles = rotation_angle_deg(rel[:, :3, :3], np.eye(3)[None])
     # camera b's centre seen from camera a is the translation of T_cam_a_from_cam_b
     return float(np.median(angles)), float(np.median(np.linalg.norm(rel[:, :3, 3], axis=1)))
